@@ -6,9 +6,10 @@ and the controller at 500 Hz), following a 10 deg sine. Two phases of ``--minute
 run so that their figures compare on this machine: without recording, then with.
 
 Figures:
-  samples           per topic, what the bus counted during the recording and what the file holds
+  samples           per topic, what the bus tap offered the recorder and what the file holds
   dropped           sequence gaps + back-pressure + encode errors, over every topic (target 0)
-  writer_cpu_share  the recorder thread's CPU time / the recording's wall time
+  writer_cpu_share  the writer process's CPU time / the recording's wall time
+  sender_cpu_share  the same of the thread that pickles samples to it, in the loop's process
   mb_per_minute     the session file's size per minute
   jitter_ms         the loop's period jitter p50 / p99 / max without and with recording, and the
                     p99 ratio (target: within 10 %)
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import threading
@@ -35,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from backend.config import load_bench  # noqa: E402
 from backend.core.bench import BenchCore, _timing_dict  # noqa: E402
+from backend.core.process import SWITCH_INTERVAL_S  # noqa: E402
 from backend.experiments.simclock import sim_clock_data  # noqa: E402
 from hardware.clock import WallClock  # noqa: E402
 
@@ -55,6 +58,12 @@ def bench_file(tmp: Path) -> Path:
     return path
 
 
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of another process (Linux: /proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def phase(core: BenchCore, seconds: float) -> dict[str, Any]:
     core.command("reset_timing", {})
     time.sleep(seconds)
@@ -66,6 +75,8 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     a = ap.parse_args()
     seconds = a.minutes * 60.0
+    # as the core process runs the loop (backend.core.process)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     with tempfile.TemporaryDirectory() as d:
         core = BenchCore(load_bench(bench_file(Path(d))), WallClock())
         core.connect()
@@ -76,16 +87,17 @@ def main() -> None:
             core.command("set_reference", {"waveform": "sine", "amplitude_deg": 10, "period_s": 10})
             time.sleep(1.0)
             without = phase(core, seconds)
-            before = {n: core.bus.topic(n).count for n in core.bus.names()}
             started = core.command("recording_start", {"name": "bench"})
             recorder = core.recorder
             assert recorder is not None
             t0 = time.monotonic()
             with_rec = phase(core, seconds)
-            after = {n: core.bus.topic(n).count for n in core.bus.names()}
             ident = recorder._thread.ident
             assert ident is not None
-            cpu = time.clock_gettime(time.pthread_getcpuclockid(ident))  # before it ends
+            assert recorder.writer_pid is not None
+            # before they end: the sender thread here, the writer process there
+            sender_cpu = time.clock_gettime(time.pthread_getcpuclockid(ident))
+            writer_cpu = process_cpu_s(recorder.writer_pid)
             wall = time.monotonic() - t0
             core.command("recording_stop", {})
             assert core.wait_recording_finished(120.0)
@@ -103,18 +115,22 @@ def main() -> None:
         in_file = {
             info.channels[c].topic: n for c, n in info.statistics.channel_message_counts.items()
         }
-    live = {n: after[n] - before.get(n, 0) for n in after if after[n] > before.get(n, 0)}
     topics = summary["topics"]
+    # what the bus tap handed the recorder, topic by topic, against what the file holds
+    live = {n: c["offered"] for n, c in topics.items()}
     dropped = sum(c["sequence_gaps"] + c["backpressure"] + c["errors"] for c in topics.values())
     missing = sum(max(0, live[n] - in_file.get(n, 0)) for n in live)
     print(
         json.dumps(
             {
                 "minutes": a.minutes,
-                "samples": {n: {"bus": live[n], "file": in_file.get(n, 0)} for n in sorted(live)},
+                "samples": {
+                    n: {"offered": live[n], "file": in_file.get(n, 0)} for n in sorted(live)
+                },
                 "dropped": dropped,
                 "missing_from_file": missing,
-                "writer_cpu_share": round(cpu / wall, 4),
+                "writer_cpu_share": round(writer_cpu / wall, 4),
+                "sender_cpu_share": round(sender_cpu / wall, 4),
                 "mb_per_minute": round(size / 1e6 / (wall / 60.0), 2),
                 "jitter_ms": {
                     "without": without["jitter_ms"],

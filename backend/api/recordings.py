@@ -203,7 +203,8 @@ def _totals(counters: dict[str, dict[str, int]]) -> DropTotals:
 
 def _row(s: SessionFile, live: dict[str, Any] | None = None) -> RecordingRow:
     """A session as listed: from the core's counters while it records, else from its file."""
-    meta = s.metadata.get("session", {})
+    meta = s.metadata.get("session", {}) if live is None else live["metadata"]
+    start = s.start_time_epoch_s if live is None else float(live["start_time_epoch_s"])
     if live is not None:
         counters: dict[str, dict[str, int]] = live["topics"]
         topics = {
@@ -229,7 +230,6 @@ def _row(s: SessionFile, live: dict[str, Any] | None = None) -> RecordingRow:
         }
         drops = _totals(stored) if "drops" in s.metadata else None
         duration = s.duration_s
-    start = s.start_time_epoch_s
     return RecordingRow(
         id=s.id,
         file=s.path.name,

@@ -107,24 +107,28 @@ def test_a_writer_that_falls_behind_costs_counted_drops_never_a_wait(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     gate = threading.Event()
-    real_write = SessionRecorder._write
+    real_send = SessionRecorder._send_batch
 
-    def slow(self: SessionRecorder, topic: str, sample: Any) -> None:
-        gate.wait(5.0)
-        real_write(self, topic, sample)
+    def stuck(self: SessionRecorder, batch: list[Any]) -> bool:
+        gate.wait(5.0)  # the pipe to the writer is full
+        return real_send(self, batch)
 
-    monkeypatch.setattr(SessionRecorder, "_write", slow)
+    monkeypatch.setattr(SessionRecorder, "_send_batch", stuck)
     rec = SessionRecorder(tmp_path / "bp.mcap", {}, queue_size=10)
     samples = _samples(20)
+    t0 = time.monotonic()
     for topic, s in samples:
         rec.offer(topic, s)  # the writer is stuck: the queue fills, the rest is counted
+    assert time.monotonic() - t0 < 1.0  # never waited for the gate
     stats = rec.stats()
     dropped = sum(c["backpressure"] for c in stats.values())
-    assert dropped >= len(samples) - 11  # 10 queued, one perhaps in the writer's hands
+    # 10 queued, at most 10 more in the sender's hands (the batch it took before it stuck)
+    assert dropped >= len(samples) - 20
     gate.set()
     summary = rec.stop()
     written = sum(c["written"] for c in summary["topics"].values())
     assert written + dropped == len(samples)
+    assert summary["problem"] is None
 
 
 def test_a_sample_that_cannot_be_encoded_is_counted_and_the_rest_written(
@@ -146,9 +150,10 @@ def test_an_existing_session_is_never_overwritten(tmp_path: Path) -> None:
     assert path.read_bytes() == b"precious"
 
 
-def _record_until_killed(path: str, ready: Any) -> None:
+def _record_until_killed(path: str, ready: Any, writer_pid: Any) -> None:
     writer_module.FLUSH_EVERY_S = 0.05
     rec = SessionRecorder(Path(path), {"operator": "kill test"}, chunk_bytes=16 * 1024)
+    writer_pid.value = rec.writer_pid
     k = 0
     while True:
         for topic, s in _samples(50):
@@ -159,20 +164,29 @@ def _record_until_killed(path: str, ready: Any) -> None:
         time.sleep(0.005)
 
 
-@pytest.mark.timeout(60)
-def test_kill_9_then_repair_recovers_everything_up_to_the_last_chunk(tmp_path: Path) -> None:
-    path = tmp_path / "killed.mcap"
+def _kill_while_recording(path: Path, also_the_writer: bool) -> None:
+    """A process recording flat out, killed with SIGKILL (its writer process too: a power
+    cut, or only the owner: a crash of the server)."""
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
-    proc = ctx.Process(target=_record_until_killed, args=(str(path), ready))
+    writer_pid = ctx.Value("i", 0)
+    proc = ctx.Process(target=_record_until_killed, args=(str(path), ready, writer_pid))
     proc.start()
     try:
         assert ready.wait(30.0)
         time.sleep(0.5)
     finally:
+        if also_the_writer and writer_pid.value:
+            os.kill(writer_pid.value, signal.SIGKILL)
         assert proc.pid is not None
         os.kill(proc.pid, signal.SIGKILL)
         proc.join(10.0)
+
+
+@pytest.mark.timeout(60)
+def test_kill_9_then_repair_recovers_everything_up_to_the_last_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    _kill_while_recording(path, also_the_writer=True)
     size = path.stat().st_size
     assert size > 16 * 1024
     with path.open("rb") as f:
@@ -206,6 +220,27 @@ def test_kill_9_then_repair_recovers_everything_up_to_the_last_chunk(tmp_path: P
     missing = CliRunner().invoke(build(), ["recording", "repair", str(tmp_path / "nope.mcap")])
     assert missing.exit_code == 2
     assert "no such file" in missing.output
+
+
+@pytest.mark.timeout(60)
+def test_when_its_owner_is_killed_the_writer_finishes_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "orphan.mcap"
+    _kill_while_recording(path, also_the_writer=False)
+    deadline = time.monotonic() + 30.0
+    summary = None
+    while summary is None and time.monotonic() < deadline:
+        with path.open("rb") as f:
+            try:
+                summary = make_reader(f).get_summary()
+            except McapError:
+                time.sleep(0.1)  # the writer is still finishing
+    assert summary is not None
+    assert summary.statistics is not None
+    assert summary.statistics.message_count > 1000
+    with path.open("rb") as f:
+        metadata = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert metadata["session_end"]["notes"] == writer_module.ORPHANED
+    assert metadata["session"]["operator"] == "kill test"
 
 
 def test_repair_of_a_complete_session_keeps_every_message(tmp_path: Path) -> None:
