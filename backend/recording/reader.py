@@ -1,0 +1,1212 @@
+"""Sessions read back for replay: messages in file order, seeks, and timeline series, streaming
+chunk by chunk.
+
+A session (``backend.recording.writer``) holds one channel per bus topic, JSON bodies
+(``encode.to_plain``) under ``needlebench.<Class>`` schemas and frames as
+``foxglove.CompressedImage`` JPEG; log time = host receive time and publish time = device time,
+both epoch ns (the bench clock plus the ``session`` metadata's ``clock_offset_s``); sequence =
+``seq & 0xFFFFFFFF``.
+
+Order. The order of the messages in the file is the order the bus published them in the live
+run (one FIFO from the bus's tap to the file); replay and software in the loop depend on it, so
+everything here walks the file in that order, never re-sorted by time. Log times are nearly, not strictly,
+monotone in it (a stream device's sample received before a tick's motor reading is published
+after it), so the chunks' time ranges overlap by a few milliseconds. Nothing assumes sorted
+times: at open, from the summary's chunk indexes alone, the reader keeps the running maximum of
+the chunks' end times and the running minimum (from the end) of their start times; a time bound
+maps to the first or last chunk that can hold it by bisection, exactly. A chunk's topics are in
+its index too, so a chunk without the topics asked for is never read, and where they are a few
+of its topics, MCAP's message indexes point at their records. Memory stays one decompressed
+chunk (~256 KiB) plus the chunk indexes, whatever the session's length.
+
+Time bounds are resolved to ``TIME_TOLERANCE_NS``: log times are integer ns made from the bench
+clock in float arithmetic on the epoch scale (about 0.24 us resolution today), so a sample at
+exactly ``t_s`` must not fall on the wrong side of ``t_s`` by rounding.
+
+Decoding rebuilds the real record classes (``hardware.samples``, ``backend.records``) from their
+dataclass fields and type hints: a generic builder (``typing.get_type_hints``) that knows JSON's
+losses (tuples and arrays came back as lists, enums as values, non-finite floats as null), and
+msgspec's typed JSON decoder driven by the same classes as the fast path (several times faster,
+so that replay keeps well ahead of real time); whatever the fast path refuses goes through the
+generic builder, which either builds the record or says which field is wrong and why.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import bisect
+import dataclasses
+import decimal
+import enum
+import functools
+import logging
+import math
+import os
+import struct
+import threading
+import types
+import typing
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import cv2
+import lz4.frame
+import msgspec
+import numpy as np
+import numpy.typing as npt
+import zstandard
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import ChunkIndex
+from mcap.records import Message as McapMessage
+
+import backend.records
+import hardware.samples
+from backend.records import OperatorEvent
+from hardware.samples import FrameSample
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+TIME_TOLERANCE_NS = 1_000
+LOOKBACK_S = 30.0  # how far back a seek looks for a topic's latest sample
+SERIES_BATCH = 8192  # samples binned at once
+IMAGE_SCHEMA = "foxglove.CompressedImage"
+EVENTS_TOPIC = "events"
+
+# MCAP records (MCAP specification, "Records"): opcodes and fixed layouts, little endian
+_OP_CHUNK = 0x06
+_OP_MESSAGE = 0x05
+_OP_MESSAGE_INDEX = 0x07
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, byte length of the entries
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
+# a message record's head: opcode, length, channel id, sequence, log time, publish time
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+
+
+def _records_of(module: types.ModuleType) -> tuple[type, ...]:
+    """The record classes a module defines (its dataclasses)."""
+    return tuple(
+        obj
+        for obj in vars(module).values()
+        if isinstance(obj, type)
+        and dataclasses.is_dataclass(obj)
+        and obj.__module__ == module.__name__
+    )
+
+
+# every record the bus carries is defined in one of these two modules
+KNOWN_RECORDS: tuple[type, ...] = _records_of(hardware.samples) + _records_of(backend.records)
+
+
+def record_classes(extra: Iterable[type] = ()) -> dict[str, type]:
+    """The record classes by schema name (``needlebench.<ClassName>``, as ``encode`` names
+    them); ``extra``: classes of other layers (an estimator's own record) to rebuild too."""
+    return {f"needlebench.{cls.__name__}": cls for cls in (*KNOWN_RECORDS, *extra)}
+
+
+class SessionReadError(ValueError):
+    """The file is not a session this reader can read: what, where and why."""
+
+
+class UnfinishedSessionError(SessionReadError):
+    """The file has no summary section: the recording did not finish."""
+
+
+class SessionMessage(NamedTuple):
+    """One message as replay sees it: ``log_time_s`` on the bench clock."""
+
+    topic: str
+    log_time_s: float
+    sample: Any
+
+
+class SessionEvent(NamedTuple):
+    """An operator's mark; ``t_s`` on the bench clock."""
+
+    t_s: float
+    label: str
+    note: str
+
+
+@dataclass(frozen=True, slots=True)
+class TopicInfo:
+    name: str
+    schema_name: str
+    message_encoding: str
+    message_count: int
+
+
+@dataclass(frozen=True)
+class Series:
+    """A numeric field of one topic over a window, for a timeline plot. Binned: per non-empty
+    bin its start time ``t_s`` (bench clock), the ``min``, ``max`` and ``last`` value;
+    ``full_rate``: the window held fewer than 2 x bins samples, and these are the samples
+    themselves (``min`` = ``max`` = ``last`` = the value, ``t_s`` their log times)."""
+
+    topic: str
+    field: str
+    start_s: float
+    end_s: float
+    bin_width_s: float
+    full_rate: bool
+    samples: int  # samples of the window that had the field
+    t_s: npt.NDArray[np.float64]
+    min: npt.NDArray[np.float64]
+    max: npt.NDArray[np.float64]
+    last: npt.NDArray[np.float64]
+
+
+# -- decoding -------------------------------------------------------------------------------
+
+
+class _FieldError(ValueError):
+    """A value that does not fit its field; ``where`` is its dotted path."""
+
+    def __init__(self, where: str, why: str) -> None:
+        super().__init__(f"{where or 'body'}: {why}")
+
+
+_Convert = Callable[[Any, str], Any]  # (plain value, dotted path) -> field value
+
+
+def _join(where: str, name: object) -> str:
+    return f"{where}.{name}" if where else str(name)
+
+
+def _kind(value: object) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+def _as_float(value: Any, where: str) -> float:
+    if type(value) is float:
+        return value
+    if value is None:
+        return math.nan  # to_plain writes a non-finite float as null
+    if isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    raise _FieldError(where, f"expected a number, got {_kind(value)}")
+
+
+def _as_int(value: Any, where: str) -> int:
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    raise _FieldError(where, f"expected an integer, got {_kind(value)}")
+
+
+def _exact(kind: type) -> _Convert:
+    def convert(value: Any, where: str) -> Any:
+        if type(value) is not kind:
+            raise _FieldError(where, f"expected {kind.__name__}, got {_kind(value)}")
+        return value
+
+    return convert
+
+
+def _any(value: Any, where: str) -> Any:
+    return value
+
+
+def _optional(inner: _Convert) -> _Convert:
+    def convert(value: Any, where: str) -> Any:
+        return None if value is None else inner(value, where)
+
+    return convert
+
+
+def _first_of(options: list[_Convert]) -> _Convert:
+    def convert(value: Any, where: str) -> Any:
+        reasons = []
+        for option in options:
+            try:
+                return option(value, where)
+            except _FieldError as exc:
+                reasons.append(str(exc))
+        raise _FieldError(where, " / ".join(reasons))
+
+    return convert
+
+
+def _enum(kind: type[enum.Enum]) -> _Convert:
+    def convert(value: Any, where: str) -> Any:
+        try:
+            return kind(value)
+        except ValueError:
+            raise _FieldError(where, f"{value!r} is not a {kind.__name__}") from None
+
+    return convert
+
+
+def _sequence(item: _Convert, make: type) -> _Convert:
+    def convert(value: Any, where: str) -> Any:
+        if not isinstance(value, list):
+            raise _FieldError(where, f"expected an array, got {_kind(value)}")
+        return make(item(v, _join(where, k)) for k, v in enumerate(value))
+
+    return convert
+
+
+def _fixed_tuple(items: list[_Convert]) -> _Convert:
+    def convert(value: Any, where: str) -> Any:
+        if not isinstance(value, list) or len(value) != len(items):
+            got = len(value) if isinstance(value, list) else _kind(value)
+            raise _FieldError(where, f"expected {len(items)} items, got {got}")
+        return tuple(
+            c(v, _join(where, k)) for k, (c, v) in enumerate(zip(items, value, strict=True))
+        )
+
+    return convert
+
+
+def _array_dtype(hint: Any) -> np.dtype[Any] | None:
+    """The dtype of an ``npt.NDArray[...]`` hint (None: not an array hint)."""
+    if hint is np.ndarray:
+        return np.dtype(np.float64)
+    if typing.get_origin(hint) is not np.ndarray:
+        return None
+    args = typing.get_args(hint)
+    scalar = typing.get_args(args[1]) if len(args) == 2 else ()
+    return np.dtype(scalar[0] if scalar and isinstance(scalar[0], type) else np.float64)
+
+
+def _check_numbers(value: Any, where: str) -> None:
+    if isinstance(value, list):
+        for k, v in enumerate(value):
+            _check_numbers(v, _join(where, k))
+    elif value is not None and (type(value) not in (float, int)):
+        raise _FieldError(where, f"expected a number, got {_kind(value)}")
+
+
+def _readonly_array(value: Any, dtype: np.dtype[Any], where: str) -> npt.NDArray[Any]:
+    """A read-only array from its JSON list; null (a non-finite value) comes back as NaN."""
+    if not isinstance(value, list):
+        raise _FieldError(where, f"expected an array, got {_kind(value)}")
+    _check_numbers(value, where)
+    try:
+        arr = np.array(value, dtype=dtype)
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise _FieldError(where, str(exc)) from None
+    arr.flags.writeable = False
+    return arr
+
+
+def _array(dtype: np.dtype[Any]) -> _Convert:
+    return lambda value, where: _readonly_array(value, dtype, where)
+
+
+def _converter(hint: Any) -> _Convert:
+    """How a plain JSON value becomes a value of type ``hint``."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        inner = (
+            _converter(options[0])
+            if len(options) == 1
+            else _first_of([_converter(a) for a in options])
+        )
+        return _optional(inner) if len(options) < len(args) else inner
+    dtype = _array_dtype(hint)
+    if dtype is not None:
+        return _array(dtype)
+    if hint is float:
+        return _as_float
+    if hint is int:
+        return _as_int
+    if hint in (bool, str):
+        return _exact(hint)
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        return _enum(hint)
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return _record_builder(hint)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return _sequence(_converter(args[0]), tuple)
+        if args:
+            return _fixed_tuple([_converter(a) for a in args])
+        return _sequence(_any, tuple)
+    if origin is list:
+        return _sequence(_converter(args[0]) if args else _any, list)
+    return _any  # dict, Any, or a hint JSON cannot say more about: the plain value
+
+
+@functools.cache
+def _record_builder(cls: type) -> _Convert:
+    """A record of class ``cls`` from its plain dict, field by field from the type hints."""
+    hints = typing.get_type_hints(cls)
+    fields = [
+        (
+            f.name,
+            _converter(hints[f.name]),
+            f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING,
+        )
+        for f in dataclasses.fields(cls)
+        if f.init
+    ]
+
+    def build(plain: Any, where: str) -> Any:
+        if not isinstance(plain, dict):
+            raise _FieldError(where, f"expected an object, got {_kind(plain)}")
+        kwargs = {}
+        for name, convert, required in fields:
+            if name in plain:
+                kwargs[name] = convert(plain[name], _join(where, name))
+            elif required:
+                raise _FieldError(_join(where, name), "missing")
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as exc:
+            raise _FieldError(where, f"{cls.__name__}: {exc}") from None
+
+    return build
+
+
+_F64 = np.dtype(np.float64)
+_HOOK_DTYPES: dict[Any, np.dtype[Any] | None] = {}  # array hint -> dtype, as met
+_PACKERS: dict[int, Callable[..., bytes]] = {}  # n -> packs n native doubles
+
+
+def _float_array(value: list[float]) -> npt.NDArray[np.float64]:
+    """A read-only float64 array of a list of floats: packed into bytes, which numpy wraps
+    read-only as they are (cheaper than ``np.array`` and then clearing its write flag)."""
+    n = len(value)
+    pack = _PACKERS.get(n)
+    if pack is None:
+        pack = _PACKERS[n] = struct.Struct(f"={n}d").pack
+    return np.frombuffer(pack(*value), _F64)
+
+
+def _msgspec_array_hook(kind: type, value: Any) -> Any:
+    """msgspec's hook for the types it does not know: the records' numpy arrays. The common
+    case, a flat list of floats, costs a type check per item (what refuses a text or a boolean
+    that numpy would quietly convert) and one copy; anything else (integers, null for NaN,
+    nesting, other dtypes) takes the careful way."""
+    dtype = _HOOK_DTYPES.get(kind)
+    if dtype is None:
+        dtype = _HOOK_DTYPES[kind] = _array_dtype(kind)
+        if dtype is None:
+            raise NotImplementedError(f"no decoder for {kind}")
+    if dtype is _F64 and type(value) is list:
+        for item in value:
+            if type(item) is not float:
+                break
+        else:
+            return _float_array(value)
+    try:
+        return _readonly_array(value, dtype, "")
+    except _FieldError as exc:
+        raise ValueError(str(exc)) from None
+
+
+_plain_json = msgspec.json.Decoder()
+
+# (body, sequence, log time ns, publish time ns) -> sample; raises _FieldError or ValueError
+_BodyDecoder = Callable[[Any, int, int, int], Any]
+
+
+def _fast_decoder(cls: type) -> Callable[[Any], Any] | None:
+    """msgspec's typed JSON decoder for ``cls`` (None if a field type is beyond it)."""
+    try:
+        return msgspec.json.Decoder(type=cls, dec_hook=_msgspec_array_hook).decode
+    except TypeError:
+        return None
+
+
+def _generic_decoder(cls: type) -> _BodyDecoder:
+    builder = _record_builder(cls)
+
+    def decode(data: Any, seq: int, log_ns: int, pub_ns: int) -> Any:
+        try:
+            plain = _plain_json.decode(data)
+        except msgspec.DecodeError as exc:
+            raise _FieldError("", f"not JSON: {exc}") from None
+        return builder(plain, "")
+
+    return decode
+
+
+def _frame_decoder(clock_offset_ns: int) -> _BodyDecoder:
+    """A ``FrameSample`` from a CompressedImage: the image decoded as stored (grey stays
+    grey), host time from the log time, seq from the message's sequence, device time from the
+    image's time stamp (the writer stamps the host time when the device gave none; then the
+    publish time equals the log time)."""
+
+    def decode(data: Any, seq: int, log_ns: int, pub_ns: int) -> FrameSample:
+        try:
+            body = _plain_json.decode(data)
+        except msgspec.DecodeError as exc:
+            raise _FieldError("", f"not JSON: {exc}") from None
+        if not isinstance(body, dict):
+            raise _FieldError("", f"expected an object, got {_kind(body)}")
+        stamp = body.get("timestamp")
+        if not isinstance(stamp, dict):
+            raise _FieldError("timestamp", f"expected an object, got {_kind(stamp)}")
+        sec = _as_int(stamp.get("sec"), "timestamp.sec")
+        nsec = _as_int(stamp.get("nsec"), "timestamp.nsec")
+        text = body.get("data")
+        if not isinstance(text, str):
+            raise _FieldError("data", f"expected base64 text, got {_kind(text)}")
+        try:
+            encoded = base64.b64decode(text, validate=True)
+        except binascii.Error as exc:
+            raise _FieldError("data", f"not base64: {exc}") from None
+        try:
+            image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            raise _FieldError("data", f"not a decodable image: {exc}") from None
+        if image is None:
+            raise _FieldError("data", f"not a decodable {body.get('format', '?')} image")
+        if image.dtype != np.uint8:
+            raise _FieldError("data", f"a {image.dtype} image: frames are 8-bit")
+        image = typing.cast(npt.NDArray[np.uint8], image)
+        host_s = (log_ns - clock_offset_ns) / 1e9
+        stamp_s = sec + nsec / 1e9
+        stamped_host = pub_ns == log_ns and abs(stamp_s - host_s) < 1e-6
+        device_s = None if stamped_host else stamp_s
+        return FrameSample(seq=seq, host_time_s=host_s, device_time_s=device_s, image=image)
+
+    return decode
+
+
+def _plain_decoder(data: Any, seq: int, log_ns: int, pub_ns: int) -> dict[str, Any]:
+    """A message of a schema this reader does not know: its JSON as a plain dict."""
+    try:
+        plain = _plain_json.decode(data)
+    except msgspec.DecodeError as exc:
+        raise _FieldError("", f"not JSON: {exc}") from None
+    return plain if isinstance(plain, dict) else {"value": plain}
+
+
+def _opaque_decoder(encoding: str) -> _BodyDecoder:
+    """A message in an encoding other than JSON: kept as bytes."""
+    return lambda data, seq, log_ns, pub_ns: {"message_encoding": encoding, "data": bytes(data)}
+
+
+class _Channel:
+    """One channel of the file and how its bodies decode: ``fast`` (msgspec, for the record
+    classes; None otherwise) and ``body`` (the generic builder, the frame decoder, or plain
+    JSON), whose errors ``fallback`` turns into a ValueError naming the topic, the sequence and
+    the reason."""
+
+    __slots__ = ("body", "encoding", "fast", "id", "schema_name", "topic")
+
+    def __init__(
+        self,
+        cid: int,
+        topic: str,
+        schema_name: str,
+        encoding: str,
+        decoders: tuple[Callable[[Any], Any] | None, _BodyDecoder],
+    ) -> None:
+        self.id = cid
+        self.topic = topic
+        self.schema_name = schema_name
+        self.encoding = encoding
+        self.fast, self.body = decoders
+
+    def decode(self, data: Any, seq: int, log_ns: int, pub_ns: int) -> Any:
+        if self.fast is not None:
+            try:
+                return self.fast(data)
+            except ValueError:  # msgspec's errors: null for a NaN, or a malformed body
+                pass
+        return self.fallback(data, seq, log_ns, pub_ns)
+
+    def fallback(self, data: Any, seq: int, log_ns: int, pub_ns: int) -> Any:
+        try:
+            return self.body(data, seq, log_ns, pub_ns)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(
+                f"topic {self.topic!r}, sequence {seq}, log time {log_ns} ns: "
+                f"malformed {self.schema_name or 'schemaless'} message: {exc}"
+            ) from None
+
+
+# -- the reader -----------------------------------------------------------------------------
+
+
+def _decimal_ns(text: str) -> int:
+    """Seconds written as decimal text, as exact integer ns (a float would lose ~0.2 us)."""
+    try:
+        value = decimal.Decimal(text.strip())
+    except decimal.InvalidOperation:
+        raise ValueError(f"not a number: {text!r}") from None
+    if not value.is_finite():
+        raise ValueError(f"not a finite number: {text!r}")
+    return int(value.scaleb(9).to_integral_value())
+
+
+def _field_path(field: str) -> list[str | int]:
+    return [int(p) if p.isdigit() else p for p in field.split(".")]
+
+
+@functools.cache
+def _head_decoder(head: str) -> Callable[[Any], Any]:
+    """A decoder of one top-level field of a JSON object (``.value``; ``msgspec.UNSET`` when
+    absent): msgspec steps over the other fields without building them, which is most of the
+    cost of a series over a long session."""
+    field = msgspec.field(default=msgspec.UNSET, name=head)
+    struct = msgspec.defstruct("Head", [("value", Any, field)])
+    return msgspec.json.Decoder(struct).decode
+
+
+def _lookup(plain: Any, path: list[str | int]) -> Any:
+    """The value at a dotted path, None where the sample lacks it."""
+    value = plain
+    for part in path:
+        if isinstance(part, int):
+            if not isinstance(value, list) or part >= len(value):
+                return None
+            value = value[part]
+        else:
+            if not isinstance(value, dict):
+                return None
+            value = value.get(part)
+    return value
+
+
+class _Bins:
+    """min, max and last per bin of [start, start + bins x width), built from batches of
+    samples as they stream (numpy per batch: a Python step per sample costs more than the
+    decoding)."""
+
+    def __init__(self, start_ns: int, end_ns: int, bins: int) -> None:
+        self.start_ns = start_ns
+        self.bins = bins
+        self.per_ns = bins / max(1, end_ns - start_ns)
+        self.min = np.full(bins, np.inf)
+        self.max = np.full(bins, -np.inf)
+        self.last = np.full(bins, np.nan)
+        self.count = np.zeros(bins, np.int64)
+
+    def add(self, times_ns: list[int], values: list[float]) -> None:
+        """A batch, in file order (the last of a bin is the last of the file's)."""
+        if not times_ns:
+            return
+        t = np.array(times_ns, np.int64)
+        v = np.array(values, np.float64)
+        k = ((t - self.start_ns) * self.per_ns).astype(np.int64)
+        np.clip(k, 0, self.bins - 1, out=k)
+        np.minimum.at(self.min, k, v)
+        np.maximum.at(self.max, k, v)
+        np.add.at(self.count, k, 1)
+        filled, last_at = np.unique(k[::-1], return_index=True)
+        self.last[filled] = v[::-1][last_at]
+
+
+def _frozen(values: list[float]) -> npt.NDArray[np.float64]:
+    arr = np.array(values, dtype=np.float64)
+    arr.flags.writeable = False
+    return arr
+
+
+class SessionReader:
+    """A finished session (its summary section present), read chunk by chunk.
+
+    Safe to use from several threads: reads are positional (``os.pread``), and each iterator
+    holds its own chunk."""
+
+    def __init__(self, path: Path | str, extra_records: Iterable[type] = ()) -> None:
+        self.path = Path(path)
+        self._classes = record_classes(extra_records)
+        self.chunks_read = 0  # how many chunks were decompressed: what a seek cost
+        self.malformed: dict[str, int] = {}  # topic -> messages skipped (skip_malformed)
+        self.corrupt_chunks = 0  # chunks skipped (skip_malformed): unreadable
+        self._lock = threading.Lock()
+        try:
+            self._fd: int | None = os.open(self.path, os.O_RDONLY)
+        except OSError as exc:
+            raise SessionReadError(f"{self.path}: cannot open: {exc.strerror}") from None
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- opening --------------------------------------------------------------------------
+    def _open(self) -> None:
+        size = os.fstat(self._require_fd()).st_size
+        if size < 2 * len(MAGIC) or self._read_at(0, len(MAGIC)) != MAGIC:
+            raise SessionReadError(f"{self.path}: not an MCAP file (no MCAP magic at its start)")
+        if self._read_at(size - len(MAGIC), len(MAGIC)) != MAGIC:
+            raise self._unfinished("it does not end with the MCAP footer")
+        with self.path.open("rb") as f:
+            try:
+                reader = make_reader(f)
+                summary = reader.get_summary()
+                metadata = (
+                    {}
+                    if summary is None
+                    else {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+                )
+            except (McapError, struct.error, EOFError, KeyError, ValueError) as exc:
+                why = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                raise SessionReadError(
+                    f"{self.path}: summary section unreadable ({why}); if the recording did not "
+                    f"finish, recover it with `needlebench recording repair {self.path}`"
+                ) from None
+        if summary is None:
+            raise self._unfinished("its footer says it has no summary section")
+        self.metadata: dict[str, dict[str, str]] = metadata
+        raw_offset = metadata.get("session", {}).get("clock_offset_s")
+        try:
+            self._offset_ns = 0 if raw_offset is None else _decimal_ns(raw_offset)
+        except ValueError as exc:
+            raise SessionReadError(f"{self.path}: session metadata clock_offset_s: {exc}") from None
+        self._channels: dict[int, _Channel] = {}
+        self._by_schema: dict[tuple[str, str], tuple[Callable[[Any], Any] | None, _BodyDecoder]]
+        self._by_schema = {}
+        for cid, channel in summary.channels.items():
+            schema = summary.schemas.get(channel.schema_id)
+            name = schema.name if schema is not None else ""
+            self._channels[cid] = _Channel(
+                cid, channel.topic, name, channel.message_encoding,
+                self._decoders(name, channel.message_encoding),
+            )  # fmt: skip
+        stats = summary.statistics
+        counts = stats.channel_message_counts if stats is not None else {}
+        self.topics: dict[str, TopicInfo] = {}
+        for ch in self._channels.values():
+            known = self.topics.get(ch.topic)
+            n = counts.get(ch.id, 0) + (known.message_count if known else 0)
+            self.topics[ch.topic] = TopicInfo(ch.topic, ch.schema_name, ch.encoding, n)
+        self._chunks: list[ChunkIndex] = sorted(
+            (
+                c
+                for c in summary.chunk_indexes
+                if c.message_index_offsets or c.message_start_time or c.message_end_time
+            ),
+            key=lambda c: c.chunk_start_offset,
+        )
+        if stats is not None and stats.message_count and not self._chunks:
+            raise SessionReadError(
+                f"{self.path}: its messages are not in indexed chunks (the recorder always "
+                "chunks them); rewrite it with `needlebench recording repair`"
+            )
+        ends = [c.message_end_time for c in self._chunks]
+        starts = [c.message_start_time for c in self._chunks]
+        # running max of the ends (forward) and running min of the starts (from the end): both
+        # monotone, so a time maps to a chunk position by bisection even where ranges overlap
+        self._max_end: list[int] = []
+        top = -1
+        for e in ends:
+            top = max(top, e)
+            self._max_end.append(top)
+        self._min_start: list[int] = [0] * len(starts)
+        low = 2**64
+        for k in range(len(starts) - 1, -1, -1):
+            low = min(low, starts[k])
+            self._min_start[k] = low
+        self._span_ns = (
+            (stats.message_start_time, stats.message_end_time)
+            if stats is not None and stats.message_count
+            else None
+        )
+        self._events: list[SessionEvent] | None = None
+
+    def _unfinished(self, why: str) -> UnfinishedSessionError:
+        return UnfinishedSessionError(
+            f"{self.path}: not a finished session: {why} (still being recorded, or cut short "
+            "by a crash or a kill); if it is not being recorded, recover it with "
+            f"`needlebench recording repair {self.path}`"
+        )
+
+    def _decoders(
+        self, schema_name: str, encoding: str
+    ) -> tuple[Callable[[Any], Any] | None, _BodyDecoder]:
+        if encoding != "json":
+            return None, _opaque_decoder(encoding)
+        if schema_name == IMAGE_SCHEMA:
+            return None, _frame_decoder(self._offset_ns)
+        cls = self._classes.get(schema_name)
+        if cls is None:
+            return None, _plain_decoder
+        return _fast_decoder(cls), _generic_decoder(cls)
+
+    # -- what the file says about itself -------------------------------------------------
+    @property
+    def clock_offset_s(self) -> float:
+        """Epoch time minus bench clock time during the session."""
+        return self._offset_ns / 1e9
+
+    def _meta_ns(self, record: str, key: str) -> int | None:
+        raw = self.metadata.get(record, {}).get(key)
+        try:
+            return None if raw is None else _decimal_ns(raw)
+        except ValueError:
+            log.warning("%s: metadata %s.%s unreadable: %r", self.path.name, record, key, raw)
+            return None
+
+    @property
+    def start_epoch_ns(self) -> int:
+        """When the session started (the recorder's start, else its first message)."""
+        start = self._meta_ns("session", "start_time_epoch_s")
+        if start is None:
+            start = self._span_ns[0] if self._span_ns else self._offset_ns
+        return start
+
+    @property
+    def end_epoch_ns(self) -> int:
+        """When the session stopped (the recorder's stop, else its last message)."""
+        end = self._meta_ns("session_end", "stop_time_epoch_s")
+        if end is None:
+            end = self._span_ns[1] if self._span_ns else self.start_epoch_ns
+        if self._span_ns is not None:
+            end = max(end, self._span_ns[1])
+        return end
+
+    @property
+    def start_epoch_s(self) -> float:
+        return self.start_epoch_ns / 1e9
+
+    @property
+    def end_epoch_s(self) -> float:
+        return self.end_epoch_ns / 1e9
+
+    @property
+    def start_s(self) -> float:
+        """The session's start on the bench clock."""
+        return (self.start_epoch_ns - self._offset_ns) / 1e9
+
+    @property
+    def end_s(self) -> float:
+        return (self.end_epoch_ns - self._offset_ns) / 1e9
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_epoch_ns - self.start_epoch_ns) / 1e9
+
+    @property
+    def chunk_count(self) -> int:
+        return len(self._chunks)
+
+    @property
+    def events(self) -> list[SessionEvent]:
+        """The operator's marks (the ``events`` topic); only the chunks holding them are read.
+        A mark that does not decode is left out and logged."""
+        if self._events is None:
+            out: list[SessionEvent] = []
+            for topic, t_s, ev in self.messages(topics=[EVENTS_TOPIC], skip_malformed=True):
+                if isinstance(ev, OperatorEvent):
+                    out.append(SessionEvent(t_s, ev.label, ev.note))
+                elif isinstance(ev, dict):
+                    out.append(SessionEvent(t_s, str(ev.get("label", "")), str(ev.get("note", ""))))
+                else:
+                    log.warning("%s: %s at %.3f s is not an event", self.path.name, topic, t_s)
+            self._events = out
+        return self._events
+
+    # -- reading chunks ---------------------------------------------------------------------
+    def _require_fd(self) -> int:
+        if self._fd is None:
+            raise ValueError(f"{self.path}: the reader is closed")
+        return self._fd
+
+    def _read_at(self, offset: int, size: int) -> bytes:
+        fd = self._require_fd()
+        if hasattr(os, "pread"):
+            return os.pread(fd, size, offset)
+        with self._lock:  # no positional reads here: one seek-and-read at a time
+            os.lseek(fd, offset, os.SEEK_SET)
+            return os.read(fd, size)
+
+    def _chunk_records(self, index: ChunkIndex) -> bytes:
+        """The decompressed records of one chunk."""
+        at = index.chunk_start_offset
+        raw = self._read_at(at, index.chunk_length)
+        where = f"{self.path}: chunk at byte {at}"
+        if len(raw) < _CHUNK_HEAD.size + 4 or raw[0] != _OP_CHUNK:
+            raise SessionReadError(f"{where}: not a chunk record (the chunk index is wrong)")
+        pos = _CHUNK_HEAD.size
+        usize = _CHUNK_HEAD.unpack_from(raw, 0)[4]
+        (name_len,) = _U32.unpack_from(raw, pos)
+        pos += 4
+        compression = raw[pos : pos + name_len].decode("ascii", "replace")
+        pos += name_len
+        if pos + 8 > len(raw):
+            raise SessionReadError(f"{where}: cut short")
+        (records_len,) = _U64.unpack_from(raw, pos)
+        pos += 8
+        data = raw[pos : pos + records_len]
+        if len(data) != records_len:
+            raise SessionReadError(f"{where}: cut short ({len(data)} of {records_len} bytes)")
+        self.chunks_read += 1
+        try:
+            if compression == "zstd":
+                return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+            if compression == "lz4":
+                return bytes(lz4.frame.decompress(data))
+        except (zstandard.ZstdError, RuntimeError) as exc:
+            raise SessionReadError(f"{where}: {compression} data corrupt: {exc}") from None
+        if compression == "":
+            return data
+        raise SessionReadError(f"{where}: unknown compression {compression!r}")
+
+    def _messages_of(self, index: ChunkIndex) -> list[tuple[int, int, int, int, bytes]]:
+        """The messages of one chunk in file order: (channel, sequence, log ns, publish ns,
+        body). The records are parsed here (one ``struct`` call per message) rather than by
+        the mcap package, whose record objects cost several times more per message."""
+        buf = self._chunk_records(index)
+        out: list[tuple[int, int, int, int, bytes]] = []
+        append = out.append
+        message_record = _MESSAGE_RECORD.unpack_from
+        full = _MESSAGE_RECORD.size
+        end = len(buf)
+        pos = 0
+        while pos < end:
+            if pos + full <= end:
+                op, length, cid, seq, log_ns, pub_ns = message_record(buf, pos)
+            else:
+                op, length = self._short_record(index, buf, pos)
+            stop = pos + _RECORD_HEAD.size + length
+            if stop > end or (op == _OP_MESSAGE and stop < pos + full):
+                raise self._bad_record(index, pos, length, end)
+            if op == _OP_MESSAGE:
+                append((cid, seq, log_ns, pub_ns, buf[pos + full : stop]))
+            pos = stop
+        return out
+
+    def _messages_in(
+        self, index: ChunkIndex, channels: set[int]
+    ) -> list[tuple[int, int, int, int, bytes]]:
+        """The messages of ``channels`` in one chunk, in file order. When they are a few of the
+        chunk's channels, the chunk's message indexes (MCAP's, written after each chunk) say
+        where they are, and only those records are parsed; otherwise the whole chunk is."""
+        present = index.message_index_offsets
+        if present and channels.issuperset(present):
+            return self._messages_of(index)
+        ours = [present[c] for c in channels if c in present]
+        if not present or 2 * len(ours) > len(present):
+            return [m for m in self._messages_of(index) if m[0] in channels]
+        base = index.chunk_start_offset + index.chunk_length
+        raw = self._read_at(base, index.message_index_length)
+        positions: list[npt.NDArray[np.uint64]] = []
+        for at in ours:
+            rel = at - base
+            if rel < 0 or rel + _INDEX_HEAD.size > len(raw):
+                raise self._bad_chunk(index, f"a message index at byte {at} outside its place")
+            op, _length, _cid, size = _INDEX_HEAD.unpack_from(raw, rel)
+            if op != _OP_MESSAGE_INDEX or rel + _INDEX_HEAD.size + size > len(raw) or size % 16:
+                raise self._bad_chunk(index, f"the message index at byte {at} is malformed")
+            pairs = np.frombuffer(raw, "<u8", size // 8, rel + _INDEX_HEAD.size)
+            positions.append(pairs[1::2])  # (log time, offset in the chunk's records)
+        buf = self._chunk_records(index)
+        end = len(buf)
+        full = _MESSAGE_RECORD.size
+        message_record = _MESSAGE_RECORD.unpack_from
+        out: list[tuple[int, int, int, int, bytes]] = []
+        for pos in np.sort(np.concatenate(positions)).tolist():
+            if pos + full > end:
+                raise self._bad_chunk(index, f"a message index points past the chunk ({pos})")
+            op, length, cid, seq, log_ns, pub_ns = message_record(buf, pos)
+            stop = pos + _RECORD_HEAD.size + length
+            if op != _OP_MESSAGE or cid not in channels or stop > end or stop < pos + full:
+                raise self._bad_chunk(index, f"a message index points at no message ({pos})")
+            out.append((cid, seq, log_ns, pub_ns, buf[pos + full : stop]))
+        return out
+
+    def _bad_chunk(self, index: ChunkIndex, why: str) -> SessionReadError:
+        return SessionReadError(f"{self.path}: chunk at byte {index.chunk_start_offset}: {why}")
+
+    def _short_record(self, index: ChunkIndex, buf: bytes, pos: int) -> tuple[int, int]:
+        """The head of a record too short to be a message (the chunk's last)."""
+        if pos + _RECORD_HEAD.size > len(buf):
+            raise SessionReadError(
+                f"{self.path}: chunk at byte {index.chunk_start_offset}: a record header cut "
+                f"at byte {pos} of {len(buf)}"
+            )
+        op, length = _RECORD_HEAD.unpack_from(buf, pos)
+        return int(op), int(length)
+
+    def _bad_record(self, index: ChunkIndex, pos: int, length: int, end: int) -> SessionReadError:
+        return SessionReadError(
+            f"{self.path}: chunk at byte {index.chunk_start_offset}: the record at byte {pos} "
+            f"({length} bytes) does not fit the chunk ({end} bytes) or is no message"
+        )
+
+    def _ns(self, t_s: float) -> int:
+        """Bench clock seconds as epoch ns."""
+        return round(t_s * 1e9) + self._offset_ns
+
+    def _channel_ids(self, topics: Iterable[str] | None) -> set[int]:
+        """The channels of ``topics`` (None: all); a topic the session lacks selects nothing."""
+        if isinstance(topics, str):
+            topics = [topics]
+        if topics is None:
+            return set(self._channels)
+        wanted = set(topics)
+        return {cid for cid, ch in self._channels.items() if ch.topic in wanted}
+
+    @staticmethod
+    def _may_hold(index: ChunkIndex, channels: set[int]) -> bool:
+        offsets = index.message_index_offsets
+        return not offsets or not channels.isdisjoint(offsets)
+
+    # -- messages ---------------------------------------------------------------------------
+    def messages(
+        self,
+        start_s: float | None = None,
+        end_s: float | None = None,
+        topics: Iterable[str] | None = None,
+        *,
+        skip_malformed: bool = False,
+    ) -> Iterator[SessionMessage]:
+        """Decoded messages with ``start_s <= log time < end_s`` (bench clock, None: open), in
+        file order, chunk by chunk. Starting late costs one bisection and about one chunk's
+        read. A malformed message raises ValueError (topic, sequence, reason) and a corrupt
+        chunk SessionReadError (which chunk, why); with ``skip_malformed`` they are counted
+        (``malformed`` per topic, ``corrupt_chunks``), logged, and the rest is read."""
+        lo = -1 if start_s is None else self._ns(start_s) - TIME_TOLERANCE_NS
+        hi = 2**64 if end_s is None else self._ns(end_s) - TIME_TOLERANCE_NS
+        wanted = self._channel_ids(topics)
+        if not wanted or hi <= lo:
+            return
+        first = bisect.bisect_left(self._max_end, lo)
+        last = bisect.bisect_left(self._min_start, hi)  # chunks from here start at or after hi
+        channels = self._channels
+        offset_ns = self._offset_ns
+        make = tuple.__new__
+        for k in range(first, last):
+            index = self._chunks[k]
+            if index.message_end_time < lo or index.message_start_time >= hi:
+                continue
+            if not self._may_hold(index, wanted):
+                continue
+            try:
+                chunk = self._messages_in(index, wanted)
+            except SessionReadError as exc:
+                if not skip_malformed:
+                    raise
+                self.corrupt_chunks += 1
+                log.warning("%s: skipped a chunk: %s", self.path.name, exc)
+                continue
+            for cid, seq, log_ns, pub_ns, body in chunk:
+                if log_ns < lo or log_ns >= hi:
+                    continue
+                ch = channels[cid]
+                sample = _UNDECODED
+                if ch.fast is not None:
+                    try:  # noqa: SIM105 (suppress() costs a context manager per message)
+                        sample = ch.fast(body)  # the hot path: msgspec, in C
+                    except ValueError:
+                        pass  # a null for a NaN, or malformed: the generic builder decides
+                if sample is _UNDECODED:  # no fast path, or it refused
+                    try:
+                        sample = ch.fallback(body, seq, log_ns, pub_ns)
+                    except ValueError as exc:
+                        if not skip_malformed:
+                            raise
+                        self._skipped(ch.topic, exc)
+                        continue
+                yield make(SessionMessage, (ch.topic, (log_ns - offset_ns) / 1e9, sample))
+
+    def _skipped(self, topic: str, exc: ValueError) -> None:
+        if topic not in self.malformed:
+            log.warning("%s: skipped (and any more of its topic): %s", self.path.name, exc)
+        self.malformed[topic] = self.malformed.get(topic, 0) + 1
+
+    def decode(self, schema_name: str, message: McapMessage, topic: str | None = None) -> Any:
+        """One MCAP message as its record: the class the schema names, a ``FrameSample`` for a
+        CompressedImage, a plain dict for a schema this reader does not know. A malformed body
+        raises ValueError naming the topic, the sequence and the reason."""
+        channel = self._channels.get(message.channel_id)
+        encoding = channel.encoding if channel is not None else "json"
+        name = topic if topic is not None else (channel.topic if channel is not None else "?")
+        decoders = self._by_schema.get((schema_name, encoding))
+        if decoders is None:  # building msgspec's decoder costs more than a message
+            decoders = self._by_schema[schema_name, encoding] = self._decoders(
+                schema_name, encoding
+            )
+        ch = _Channel(message.channel_id, name, schema_name, encoding, decoders)
+        return ch.decode(message.data, message.sequence, message.log_time, message.publish_time)
+
+    # -- seeking ----------------------------------------------------------------------------
+    def latest_before(
+        self, t_s: float, topics: Iterable[str] | None = None, lookback_s: float = LOOKBACK_S
+    ) -> dict[str, Any]:
+        """For a seek to ``t_s``: the latest sample of each topic logged at or before it. Walks
+        the chunks back from ``t_s`` until every topic is found for certain or ``lookback_s`` of
+        session is exhausted; a topic not seen in the look-back is absent. Only the chunks that
+        hold a topic still sought are read."""
+        t_ns = self._ns(t_s) + TIME_TOLERANCE_NS
+        floor_ns = t_ns - round(lookback_s * 1e9) - 2 * TIME_TOLERANCE_NS
+        pending = self._channel_ids(topics)
+        # per channel: (log ns, sequence, publish ns, body) of the best candidate so far
+        best: dict[int, tuple[int, int, int, bytes]] = {}
+        k = bisect.bisect_right(self._min_start, t_ns) - 1  # the last chunk starting <= t
+        while k >= 0 and pending:
+            reach = self._max_end[k]  # no chunk at or before k holds anything later
+            if reach < floor_ns:
+                break
+            for cid in [c for c in pending if c in best and best[c][0] >= reach]:
+                pending.discard(cid)  # found: nothing earlier in the file can beat it
+            index = self._chunks[k]
+            k -= 1
+            if not pending or index.message_end_time < floor_ns:
+                continue
+            if index.message_start_time > t_ns or not self._may_hold(index, pending):
+                continue
+            local: dict[int, tuple[int, int, int, bytes]] = {}
+            for cid, seq, log_ns, pub_ns, body in self._messages_in(index, pending):
+                if floor_ns <= log_ns <= t_ns:
+                    held = local.get(cid)
+                    if held is None or log_ns >= held[0]:  # a tie: the later in the file
+                        local[cid] = (log_ns, seq, pub_ns, body)
+            for cid, cand in local.items():
+                held = best.get(cid)
+                if held is None or cand[0] > held[0]:
+                    best[cid] = cand
+        out: dict[str, Any] = {}
+        chosen: dict[str, int] = {}
+        for cid, (log_ns, seq, pub_ns, body) in best.items():
+            ch = self._channels[cid]
+            if ch.topic in chosen and chosen[ch.topic] >= log_ns:
+                continue
+            chosen[ch.topic] = log_ns
+            out[ch.topic] = ch.decode(body, seq, log_ns, pub_ns)
+        return out
+
+    # -- timeline ---------------------------------------------------------------------------
+    def series(
+        self,
+        topic: str,
+        field: str,
+        start_s: float | None = None,
+        end_s: float | None = None,
+        bins: int = 1000,
+    ) -> Series:
+        """A numeric ``field`` (dotted path: ``measured_deg``, ``tools.0.position_mm.2``) of
+        ``topic`` over [start_s, end_s) (default: all of the session), downsampled to per-bin min, max
+        and last for a timeline plot, or the samples themselves when the window holds fewer
+        than 2 x bins. One streaming pass; memory bounded by ``bins``. Samples without the
+        field (a tool missing, a null) are left out; a field the topic's records do not have
+        at all, or one that is not a number, raises ValueError."""
+        if bins < 1:
+            raise ValueError(f"bins must be at least 1, got {bins}")
+        if topic not in self.topics:
+            raise ValueError(
+                f"{self.path.name} has no topic {topic!r} (it has {sorted(self.topics)})"
+            )
+        samples = 0
+        path = _field_path(field)
+        if isinstance(path[0], int):
+            raise ValueError(f"field {field!r}: a path starts with a field name")
+        # open ends: the whole session, and every message of it (a stream's first samples
+        # were received before the recording started; the last one is in)
+        first_ns, last_ns = self.start_epoch_ns, self.end_epoch_ns
+        if self._span_ns is not None:
+            first_ns, last_ns = min(first_ns, self._span_ns[0]), max(last_ns, self._span_ns[1])
+        t0_s = (first_ns - self._offset_ns) / 1e9 if start_s is None else start_s
+        t1_s = (last_ns - self._offset_ns) / 1e9 if end_s is None else end_s
+        if not t1_s > t0_s:
+            raise ValueError(f"series window [{t0_s}, {t1_s}) is empty")
+        lo = first_ns if start_s is None else self._ns(t0_s) - TIME_TOLERANCE_NS
+        hi = last_ns + 1 if end_s is None else self._ns(t1_s) - TIME_TOLERANCE_NS
+        limit = 2 * bins
+        times: list[int] = []  # the samples not binned yet: all of them, at full rate
+        values: list[float] = []
+        binned: _Bins | None = None
+        checked = False
+        for cid, seq, log_ns, raw in self._field_values(topic, path, lo, hi):
+            if not checked:
+                checked = True
+                if raw is _NO_FIELD:
+                    raise ValueError(
+                        f"topic {topic!r} has no field {path[0]!r} "
+                        f"(its records have {self._fields_of(cid)})"
+                    )
+            if raw is None or raw is _NO_FIELD:
+                continue
+            if type(raw) is float:
+                values.append(raw)
+            elif isinstance(raw, int) and not isinstance(raw, bool):
+                values.append(float(raw))
+            else:
+                raise ValueError(
+                    f"topic {topic!r}, sequence {seq}: field {field!r} is {_kind(raw)}, "
+                    "not a number"
+                )
+            times.append(log_ns)
+            if len(times) >= (SERIES_BATCH if binned is not None else limit):
+                if binned is None:  # too many for full rate: bins from now on
+                    binned = _Bins(self._ns(t0_s), self._ns(t1_s), bins)
+                samples += len(times)
+                binned.add(times, values)
+                times, values = [], []
+        samples += len(times)
+        if binned is None:
+            offset = self._offset_ns
+            at_full = _frozen(values)
+            stamps = _frozen([(t - offset) / 1e9 for t in times])
+            return Series(
+                topic, field, t0_s, t1_s, 0.0, True, samples, stamps, at_full, at_full, at_full
+            )
+        binned.add(times, values)
+        filled = np.flatnonzero(binned.count)
+        width_s = (t1_s - t0_s) / bins
+        return Series(
+            topic, field, t0_s, t1_s, width_s, False, samples,
+            _frozen((t0_s + filled * width_s).tolist()),
+            _frozen(binned.min[filled].tolist()),
+            _frozen(binned.max[filled].tolist()),
+            _frozen(binned.last[filled].tolist()),
+        )  # fmt: skip
+
+    def _field_values(
+        self, topic: str, path: list[str | int], lo: int, hi: int
+    ) -> Iterator[tuple[int, int, int, Any]]:
+        """(channel, sequence, log ns, value at ``path``) of the topic's messages in [lo, hi):
+        decoded as plain JSON, not as records (a plot needs one number of each)."""
+        wanted = self._channel_ids([topic])
+        decode_head = _head_decoder(str(path[0]))
+        rest = path[1:]
+        first = bisect.bisect_left(self._max_end, lo)
+        last = bisect.bisect_left(self._min_start, hi)
+        for k in range(first, last):
+            index = self._chunks[k]
+            if index.message_end_time < lo or not self._may_hold(index, wanted):
+                continue
+            for cid, seq, log_ns, _pub, body in self._messages_in(index, wanted):
+                if cid not in wanted or not lo <= log_ns < hi:
+                    continue
+                ch = self._channels[cid]
+                if ch.encoding != "json":
+                    raise ValueError(f"topic {topic!r} is {ch.encoding}, not JSON: no fields")
+                try:
+                    value = decode_head(body).value
+                except msgspec.ValidationError:  # JSON, but not an object
+                    value = msgspec.UNSET
+                except msgspec.DecodeError as exc:
+                    raise ValueError(
+                        f"topic {topic!r}, sequence {seq}: malformed message: not JSON: {exc}"
+                    ) from None
+                if value is msgspec.UNSET:
+                    yield cid, seq, log_ns, _NO_FIELD
+                else:
+                    yield cid, seq, log_ns, _lookup(value, rest)
+
+    def _fields_of(self, cid: int) -> list[str]:
+        cls = self._classes.get(self._channels[cid].schema_name)
+        return [f.name for f in dataclasses.fields(cls)] if cls is not None else ["?"]
+
+    # -- closing ----------------------------------------------------------------------------
+    def close(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+
+    def __enter__(self) -> SessionReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+_NO_FIELD: Any = object()  # a record without the series' top-level field
+_UNDECODED: Any = object()
