@@ -21,6 +21,7 @@ from backend.api import (
     experiments,
     health,
     recordings,
+    replay,
     shape,
     telemetry,
 )
@@ -28,6 +29,8 @@ from backend.api.deps import Runtime
 from backend.config import load_bench
 from backend.core.link import CoreLink, CoreProcess, CoreUnavailableError, TelemetryMirror
 from backend.experiments import track
+from backend.replay.devices import replay_registry
+from backend.replay.serve import ReplaySettings
 from backend.settings import Settings
 from backend.twin.fbg_needle import FbgNeedleTruth
 from backend.viz.scene import VizServer
@@ -37,10 +40,24 @@ log = logging.getLogger(__name__)
 FIRST_TELEMETRY_TIMEOUT_S = 10.0
 
 
+def _replay_build(settings: Settings) -> ReplaySettings | None:
+    if settings.replay is None:
+        return None
+    return ReplaySettings(
+        settings.replay.resolve(),
+        rate=settings.replay_rate,
+        loop=settings.replay_loop,
+        playing=not settings.replay_paused,
+    )
+
+
 def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        bench = load_bench(settings.config_path())
+        replay = _replay_build(settings)
+        bench = load_bench(
+            settings.config_path(), registry=None if replay is None else replay_registry()
+        )
         server = bench.file.server
         host = settings.host or server.host
         viser_port = server.viser_port if settings.viser_port is None else settings.viser_port
@@ -51,7 +68,8 @@ def create_app(settings: Settings) -> FastAPI:
         core = CoreProcess(
             bench.path,
             log_level=logging.getLevelName(settings.log_level.upper()),
-            installers=(track.install,),
+            installers=(track.install,) if replay is None else (),
+            build=replay,
         )
         endpoints = await asyncio.to_thread(core.start)
         link = CoreLink(endpoints, mirror)
@@ -104,6 +122,7 @@ def create_app(settings: Settings) -> FastAPI:
         controller.router,
         experiments.router,
         recordings.router,
+        replay.router,
         axes.router,
         estimators.router,
         shape.router,

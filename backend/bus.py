@@ -123,6 +123,9 @@ class Bus:
         for t in self._topics.values():
             t.subscribe(callback)
 
+    def taps(self) -> list[Callable[[str, Any], None]]:
+        return list(self._taps)
+
     def untap(self, callback: Callable[[str, Any], None]) -> None:
         if callback in self._taps:
             self._taps.remove(callback)

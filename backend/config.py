@@ -795,6 +795,24 @@ class Bench:
     def needle(self) -> NotchedNeedle:
         return self.needle_config.design()
 
+    def referenced_files(self) -> list[tuple[str, str, Path]]:
+        """The files this bench is made of, as ``(role, reference, path)``: the bench file
+        itself (its own name), and what it names relative to itself, as it names them (the
+        needle, the observer's plant, each FBG estimator's needle). A session attaches them
+        as ``role/reference``; a replay puts them back where the bench file looks."""
+        base = self.path.parent
+        files = [
+            ("bench", self.path.name, self.path),
+            ("needle", self.file.needle, self.needle_path),
+        ]
+        plant_file = self.file.controller.observer.plant_file
+        if plant_file is not None:
+            files.append(("calibration", plant_file, base / plant_file))
+        for est in self.file.estimators:
+            if isinstance(est, FbgShapeEstimatorConfig):
+                files.append(("estimator-needle", est.needle, base / est.needle))
+        return files
+
     def data_path(self, *parts: str) -> Path:
         """Under ``server.data_dir`` (relative to the working directory of whoever runs the
         bench: the core writes there, the web side serves from there)."""

@@ -70,3 +70,15 @@ class OperatorEvent(Sample):
 
     label: str
     note: str = ""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CommandRecord(Sample):
+    """A command the core was given that changes what the bench does (the controller's
+    reference, gains, state; a drive's jog), as JSON, with whether it was accepted. A session
+    carries them so that replay can put the controller through what the operator did."""
+
+    name: str
+    args_json: str
+    ok: bool
+    error: str = ""

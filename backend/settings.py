@@ -29,6 +29,12 @@ class Settings(BaseModel):
     static_dir: Path = Path("frontend_static")
     viz: bool = True
     log_level: str = "info"
+    # a served replay (``needlebench replay``): the session, and how it starts; ``config`` is
+    # then its replay bench
+    replay: Path | None = None
+    replay_rate: float = 1.0
+    replay_loop: bool = False
+    replay_paused: bool = False
 
     def config_path(self) -> Path:
         return find_project_file(self.config)

@@ -86,6 +86,13 @@ def wait_healthy(
 
 @contextlib.contextmanager
 def serve(tmp: Path, config: Path = SIM, *extra: str) -> Iterator[Served]:
+    with serving(tmp, "serve", "--config", str(config), *extra) as served:
+        yield served
+
+
+@contextlib.contextmanager
+def serving(tmp: Path, *command: str) -> Iterator[Served]:
+    """``needlebench COMMAND...`` (serve, replay) on free ports, until healthy; stopped after."""
     port, vport = free_port(), free_port()
     log = tmp / "server.log"
     with log.open("wb") as out:
@@ -94,16 +101,13 @@ def serve(tmp: Path, config: Path = SIM, *extra: str) -> Iterator[Served]:
                 sys.executable,
                 "-m",
                 "backend",
-                "serve",
-                "--config",
-                str(config),
+                *command,
                 "--host",
                 "127.0.0.1",
                 "--port",
                 str(port),
                 "--viser-port",
                 str(vport),
-                *extra,
             ],
             stdout=out,
             stderr=subprocess.STDOUT,

@@ -119,12 +119,16 @@ async def start_track(
     on the wall clock, then stops, disarms and writes the report. Answers at once (202) with the
     run's id; follow it with ``GET /api/experiments/{id}``. The controller must be idle or
     armed."""
+    if runtime.settings.replay is not None:
+        raise HTTPException(409, "a replay runs no experiments: its drives are recordings")
     return _status(await _request(runtime, "experiment_track", body.model_dump()))
 
 
 @router.get("/api/experiments", response_model=ExperimentList)
 async def list_experiments(runtime: RuntimeDep) -> ExperimentList:
-    """The runs the core keeps (the latest 20), running or finished."""
+    """The runs the core keeps (the latest 20), running or finished; none on a replay."""
+    if runtime.settings.replay is not None:
+        return ExperimentList(experiments=[])
     raw = await _request(runtime, "experiment_status", {})
     return ExperimentList(experiments=[_status(r) for r in raw["experiments"]])
 

@@ -122,6 +122,9 @@ class RecordingRow(BaseModel):
     bench: str | None
     operator: str | None
     notes: str | None
+    rerun_of: str | None = Field(
+        None, description="the session this one re-ran (`needlebench replay --rerun`)"
+    )
     messages: int = Field(description="messages in the file (written so far when running)")
     topics: dict[str, TopicCounts]
     drops: DropTotals | None = Field(
@@ -243,6 +246,7 @@ def _row(s: SessionFile, live: dict[str, Any] | None = None) -> RecordingRow:
         bench=meta.get("bench"),
         operator=meta.get("operator"),
         notes=meta.get("notes"),
+        rerun_of=meta.get("rerun_of"),
         messages=sum(t.messages for t in topics.values()),
         topics=topics,
         drops=drops,

@@ -27,6 +27,7 @@ FIELDS = (
     "shapes",
     "angles",
     "recording",
+    "replay",
 )
 
 

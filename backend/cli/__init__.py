@@ -10,6 +10,7 @@ from backend.cli import (
     fit,
     needle,
     recording,
+    replay,
     serve,
     shape,
     sim,
@@ -25,6 +26,7 @@ def build() -> typer.Typer:
         help="Bench software for tendon-driven active needles.",
     )
     serve.register(app)
+    replay.register(app)
     sysid.register(app)
     app.add_typer(needle.app, name="needle")
     app.add_typer(fit.app, name="fit")

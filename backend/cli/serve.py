@@ -65,11 +65,11 @@ def serve(
             lifespan="on",
         )
     )
-    if not asyncio.run(_serve(server)):
+    if not asyncio.run(serve_until_stopped(server)):
         raise _fail("needlebench: the server did not start (see the messages above)", status=1)
 
 
-async def _serve(server: object) -> bool:
+async def serve_until_stopped(server: object) -> bool:
     """Run uvicorn, printing the console's URL once it is listening."""
     import uvicorn
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import importlib.metadata
+import json
 import logging
 import math
 import re
@@ -20,6 +21,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
@@ -52,7 +54,14 @@ from backend.estimation.em_angle import EmBendAngle
 from backend.estimation.fbg_shape import FbgShapeEstimator
 from backend.estimation.fused_angle import FusedBendAngle
 from backend.recording.writer import Attachment, SessionRecorder
-from backend.records import AngleEstimate, ControlRecord, Fault, OperatorEvent, ShapeEstimate
+from backend.records import (
+    AngleEstimate,
+    CommandRecord,
+    ControlRecord,
+    Fault,
+    OperatorEvent,
+    ShapeEstimate,
+)
 from backend.twin import Twin
 from backend.twin.relay import TwinRelay
 from hardware.clock import Clock
@@ -62,6 +71,14 @@ from hardware.registry import DeviceContext, Registry, builtin_registry
 from hardware.samples import MotorSample
 
 log = logging.getLogger(__name__)
+
+
+# the commands that act on the bench, recorded on the ``commands`` topic (and replayed): not
+# the queries, not the recording's own (a replay must not start one), not events (their topic)
+ACTING_COMMANDS = frozenset(
+    {"set_reference", "excite", "set_gains", "set_observer", "axis", "set_feedback"}
+    | {e.value for e in Event if e is not Event.FAULT}
+)
 
 
 class CommandError(Exception):
@@ -91,7 +108,8 @@ class BenchCore:
         self.clock = clock
         self.registry = registry or builtin_registry()
         cfg = bench.file
-        self.twin = Twin(cfg.twin, bench.needle, clock) if cfg.twin is not None else None
+        self._needle = bench.needle
+        self.twin = Twin(cfg.twin, self._needle, clock) if cfg.twin is not None else None
         self.bus = Bus()
         context = DeviceContext(clock=clock, world=self.twin)
         self.devices: dict[str, DeviceHandle] = {}
@@ -113,26 +131,16 @@ class BenchCore:
         if failures:
             self._stop_emulators()
             raise DevicesInitError(failures)
-        self.shape_estimators: list[FbgShapeEstimator] = []
-        self.fused_estimators: list[FusedBendAngle] = []
-        # estimators doing their work off the loop thread: started, polled each tick, closed
-        self._worker_estimators: list[Any] = []
-        self.angle_estimators: dict[str, Any] = {}  # every estimator that can close the loop
-        for est_cfg in cfg.estimators:
-            self._add_estimator(est_cfg)
         tendons = cfg.controller.tendons
         self._tendon_names = (tendons.positive, tendons.negative)
         self._current_limits: tuple[float | None, float | None] = tuple(  # type: ignore[assignment]
             getattr(bench.device_params.get(n), "current_limit_a", None) for n in self._tendon_names
         )
-        self.controller = AngleController(
-            cfg.controller, bench.needle, bench.plant, self._current_limits
-        )
-        self._axis_modes: dict[str, ControlMode] = {}  # what each tendon drive was enabled in
-        self._drive_faults: dict[str, str | None] = {}  # each drive's fault when last read
+        self._build_pipeline()
         self.recorder: SessionRecorder | None = None
         self._finishing: tuple[SessionRecorder, threading.Thread] | None = None
         self._event_seq = 0
+        self._command_seq = 0
         self.axis_roles: dict[str, str] = {
             tendons.positive: "tendon_positive",
             tendons.negative: "tendon_negative",
@@ -144,13 +152,6 @@ class BenchCore:
         self._motors = [h for h in self.devices.values() if h.kind is DeviceKind.MOTOR]
         self._streams = [h for h in self.devices.values() if h.kind is not DeviceKind.MOTOR]
         self._cyclic = [h for h in self._motors if isinstance(h.device, CyclicDevice)]
-        self.feedback = cfg.controller.feedback
-        self._feedback_topic = f"estimates/{self.feedback}"
-        for est in self.shape_estimators:
-            est.publish_angle = est.name == self.feedback
-        self._drives_enabled = False  # the controller commands the tendon drives
-        self._drive_mode = "off"  # see _make_drives_follow
-        self._releasing: dict[str, float] = {}  # drive -> home it is paying out to
         self._seq = 0
         self.loop = LoopRunner(clock, cfg.controller.rate_hz, self._loop_tick)
         self.before_tick: list[Callable[[float], None]] = []
@@ -158,6 +159,49 @@ class BenchCore:
         # commands that layers above the core add (experiments): name -> handler(now, args)
         self.command_handlers: dict[str, Callable[[float, dict[str, Any]], dict[str, Any]]] = {}
         self._timing_cache: tuple[float, TimingStats] | None = None
+        # what layers above the core add to the snapshot (a replay's position): key -> status
+        self.snapshot_extras: dict[str, Callable[[], Any]] = {}
+
+    def _build_pipeline(self) -> None:
+        """The estimators, the controller and the drives' following state, as the bench file
+        describes them (a replay that seeks builds them again: ``restart_pipeline``)."""
+        cfg = self.bench.file
+        for h in self.devices.values():
+            h.estimators.clear()
+        self.shape_estimators: list[FbgShapeEstimator] = []
+        self.fused_estimators: list[FusedBendAngle] = []
+        # estimators doing their work off the loop thread: started, polled each tick, closed
+        self._worker_estimators: list[Any] = []
+        self.angle_estimators: dict[str, Any] = {}  # every estimator that can close the loop
+        for est_cfg in cfg.estimators:
+            self._add_estimator(est_cfg)
+        self.controller = AngleController(
+            cfg.controller, self.bench.needle, self.bench.plant, self._current_limits
+        )
+        self._axis_modes: dict[str, ControlMode] = {}  # what each tendon drive was enabled in
+        self._drive_faults: dict[str, str | None] = {}  # each drive's fault when last read
+        self.feedback = cfg.controller.feedback
+        self._feedback_topic = f"estimates/{self.feedback}"
+        for est in self.shape_estimators:
+            est.publish_angle = est.name == self.feedback
+        self._drives_enabled = False  # the controller commands the tendon drives
+        self._drive_mode = "off"  # see _make_drives_follow
+        self._releasing: dict[str, float] = {}  # drive -> home it is paying out to
+
+    def restart_pipeline(self) -> None:
+        """Start the estimators, the controller and the bus afresh, as when the bench started
+        (a replay's seek: what they held belongs to another time of the session). The bus's
+        taps (a recording) carry over; so do the devices."""
+        for est in self._worker_estimators:
+            est.close()
+        taps = self.bus.taps()
+        self.bus = Bus()
+        for tap in taps:
+            self.bus.tap(tap)
+        self._build_pipeline()
+        for est in self._worker_estimators:
+            est.start()
+        self._timing_cache = None
 
     def _add_estimator(self, est_cfg: EstimatorConfig) -> None:
         bench = self.bench
@@ -317,6 +361,18 @@ class BenchCore:
         for hook in self.after_tick:
             hook(now)
 
+    def tick_with_hooks(self, now: float) -> None:
+        """One tick as the loop runs it (commands polled before, telemetry after): for a loop
+        other than the core's own (a replay's)."""
+        self._loop_tick(now)
+
+    def idle_hooks(self, now: float) -> None:
+        """The hooks without the tick: a paused replay still answers and reports."""
+        for hook in self.before_tick:
+            hook(now)
+        for hook in self.after_tick:
+            hook(now)
+
     def tick(self, now: float) -> None:
         if self.twin is not None:
             self.twin.advance_to(now)
@@ -468,29 +524,46 @@ class BenchCore:
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._\-]{0,100}", name):
             raise CommandError(f"session name {name!r}: letters, digits, '.', '_', '-'", 422)
         path = self.bench.data_path("sessions", f"{name}.mcap")
-        files = [(self.bench.path, "bench"), (self.bench.needle_path, "needle")]
-        plant_file = self.bench.file.controller.observer.plant_file
-        if plant_file is not None:
-            files.append((self.bench.path.parent / plant_file, "calibration"))
-        attachments = [
-            Attachment(f"{role}/{p.name}", "application/yaml", p.read_bytes())
-            for p, role in files
-            if p.is_file()
-        ]
+        metadata = {"operator": str(args.get("operator", "")), "notes": str(args.get("notes", ""))}
+        try:
+            return self.record_to(path, metadata)
+        except FileExistsError:
+            raise CommandError(f"a session named {name!r} exists already", status=409) from None
+
+    def record_to(
+        self, path: Path, metadata: dict[str, str], epoch_offset_s: float | None = None
+    ) -> dict[str, Any]:
+        """Record every topic of the bus into ``path`` (a new file), with this bench's files
+        attached and ``metadata`` besides the bench's own; ``epoch_offset_s``: the epoch clock's
+        offset from this core's (a re-run keeps its original session's, so the two line up)."""
+        if self.recorder is not None:
+            raise CommandError(f"already recording to {self.recorder.path}", status=409)
         metadata = {
             "bench": self.bench.file.name,
             "bench_file": self.bench.path.name,
             "needle": self.bench.needle_config.name,
             "software": f"needlebench {_version()}",
-            "operator": str(args.get("operator", "")),
-            "notes": str(args.get("notes", "")),
+            **metadata,
         }
-        try:
-            self.recorder = SessionRecorder(path, metadata, attachments, clock=self.clock.now)
-        except FileExistsError:
-            raise CommandError(f"a session named {name!r} exists already", status=409) from None
+        attachments = [
+            Attachment(f"{role}/{ref}", "application/yaml", p.read_bytes())
+            for role, ref, p in self.bench.referenced_files()
+            if p.is_file()
+        ]
+        self.recorder = SessionRecorder(
+            path, metadata, attachments, clock=self.clock.now, epoch_offset_s=epoch_offset_s
+        )
         self.bus.tap(self.recorder.offer)
         return self.recorder.summary()
+
+    def stop_recording_now(self, notes: str = "") -> dict[str, Any]:
+        """Stop recording and wait until the file is complete (a headless run's end)."""
+        if self.recorder is None:
+            raise CommandError("no recording is running", status=409)
+        self._stop_recording(notes)
+        self.wait_recording_finished()
+        assert self._finishing is not None
+        return self._finishing[0].summary()
 
     def _event(self, now: float, args: dict[str, Any]) -> dict[str, Any]:
         """An operator's mark, on the ``events`` topic (recorded with everything else)."""
@@ -643,8 +716,36 @@ class BenchCore:
 
     # -- commands --------------------------------------------------------------------------
     def command(self, name: str, args: dict[str, Any]) -> dict[str, Any]:
-        """Handle one command on the loop thread; raise ``CommandError`` to refuse it."""
+        """Handle one command on the loop thread; raise ``CommandError`` to refuse it. A
+        command that acts on the bench goes on the ``commands`` topic, accepted or not."""
         now = self.clock.now()
+        if name not in ACTING_COMMANDS:  # handlers above the core act through these
+            return self._command(now, name, args)
+        try:
+            result = self._command(now, name, args)
+        except CommandError as exc:
+            self._publish_command(now, name, args, str(exc))
+            raise
+        self._publish_command(now, name, args, None)
+        return result
+
+    def _publish_command(
+        self, now: float, name: str, args: dict[str, Any], error: str | None
+    ) -> None:
+        self._command_seq += 1
+        self.bus.publish(
+            "commands",
+            CommandRecord(
+                seq=self._command_seq,
+                host_time_s=now,
+                name=name,
+                args_json=json.dumps(args, sort_keys=True, default=str),
+                ok=error is None,
+                error=error or "",
+            ),
+        )
+
+    def _command(self, now: float, name: str, args: dict[str, Any]) -> dict[str, Any]:
         ctl = self.controller
         try:
             if name == "set_reference":
@@ -965,9 +1066,18 @@ class BenchCore:
                 },
             }
             snap["needle"] = {"points_mm": [[round(float(v), 4) for v in p] for p in pts]}
+        elif fb is not None and math.isfinite(fb.angle_deg):
+            # no simulated world (a replay): the needle as the feedback measures it
+            pts = self._needle.centerline_mm(math.radians(fb.angle_deg))
+            snap["needle"] = {
+                "points_mm": [[round(float(v), 4) for v in p] for p in pts],
+                "measured": True,
+            }
         snap["shapes"] = [est.summary(now) for est in self.shape_estimators]
         snap["angles"] = self._angle_rows(now)
         snap["recording"] = None if self.recorder is None else self.recorder.summary()
+        for key, status in self.snapshot_extras.items():
+            snap[key] = status()
         return snap
 
     def _angle_rows(self, now: float) -> list[dict[str, Any]]:

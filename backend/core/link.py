@@ -61,9 +61,11 @@ class CoreProcess:
         bench_path: Path,
         log_level: int = logging.INFO,
         installers: Sequence[Callable[[BenchCore], None]] = (),
+        build: Callable[[str], BenchCore] | None = None,
     ) -> None:
         self.bench_path = bench_path
         self.installers = tuple(installers)
+        self.build = build  # builds the core from the bench file (default: a live bench)
         self.log_level = log_level
         self._dir: Path | None = None
         self._proc: BaseProcess | None = None
@@ -90,6 +92,7 @@ class CoreProcess:
                 os.getpid(),
                 self.log_level,
                 self.installers,
+                self.build,
             ),
             name="needlebench-core",
         )

@@ -147,9 +147,12 @@ def core_main(
     parent_pid: int,
     log_level: int = logging.INFO,
     installers: Sequence[Callable[[BenchCore], None]] = (),
+    build: Callable[[str], BenchCore] | None = None,
 ) -> None:
     """Entry point of the core process. ``installers`` add what the layers above the core run
-    inside the loop's process (experiments): each is called with the connected core."""
+    inside the loop's process (experiments): each is called with the connected core. ``build``
+    makes the core from the bench file's path instead of a live bench on the wall clock (a
+    replay: its own registry, clock and loop)."""
     logging.basicConfig(level=log_level, format="%(asctime)s core %(levelname)s %(message)s")
     # canopen narrates every SDO transfer and NMT command at INFO
     logging.getLogger("canopen").setLevel(max(log_level, logging.WARNING))
@@ -161,20 +164,12 @@ def core_main(
     server: CoreServer | None = None
     try:
         try:
-            bench = load_bench(bench_path)
-            # Driver threads hold the interpreter lock for short spells; if a busy process (the
-            # shape solver, the web side) kept them off the CPU while they held it, the loop would
-            # wait on them. Real-time priority below the loop's, inherited by every thread the
-            # drivers start from here on, keeps them running; spawned processes reset to normal.
-            prio = bench.file.controller.realtime_priority
-            if prio > 1:
-                set_realtime_priority(max(1, prio - DRIVER_THREAD_PRIORITY_BELOW_LOOP))
-            core = BenchCore(bench, WallClock())
+            core = build(bench_path) if build is not None else _live_core(bench_path)
             core.connect()
             for install in installers:
                 install(core)
             server = CoreServer(core, endpoints, parent_pid)
-        except (ConfigError, BenchError, zmq.ZMQError) as exc:
+        except (ConfigError, BenchError, zmq.ZMQError, ValueError) as exc:
             ready.send({"ok": False, "error": str(exc)})
             return
         stop_core = core.stop
@@ -193,3 +188,15 @@ def core_main(
         if server is not None:
             server.close()
         ready.close()
+
+
+def _live_core(bench_path: str) -> BenchCore:
+    bench = load_bench(bench_path)
+    # Driver threads hold the interpreter lock for short spells; if a busy process (the shape
+    # solver, the web side) kept them off the CPU while they held it, the loop would wait on
+    # them. Real-time priority below the loop's, inherited by every thread the drivers start
+    # from here on, keeps them running; spawned processes reset to normal.
+    prio = bench.file.controller.realtime_priority
+    if prio > 1:
+        set_realtime_priority(max(1, prio - DRIVER_THREAD_PRIORITY_BELOW_LOOP))
+    return BenchCore(bench, WallClock())

@@ -153,13 +153,14 @@ class TrackJob:
             )
         self._saved = (ctl.gains, ctl.observer_enabled)
         self.gains = gains_for(self.request.gains, ctl.gains)
+        # through the core's commands, so that a session records (and a replay repeats) them
         try:
-            ctl.set_gains(self.gains)
+            self.core.command("set_gains", self.gains.model_dump())
             if self.request.observer is not None:
-                ctl.set_observer(self.request.observer)
-        except ValueError as exc:
+                self.core.command("set_observer", {"enabled": self.request.observer})
+        except CommandError:
             self._restore()
-            raise CommandError(str(exc), status=422) from None
+            raise
         bus = self.core.bus
         bus.subscribe("controller", self._on_control)
         bus.subscribe(f"estimates/{self._feedback}", self._on_feedback)
@@ -283,11 +284,10 @@ class TrackJob:
         if self._saved is None:
             return
         gains, observer = self._saved
-        ctl = self.core.controller
-        ctl.set_gains(gains)
-        if observer != ctl.observer_enabled:
-            ctl.set_observer(observer)
         self._saved = None
+        self.core.command("set_gains", gains.model_dump())
+        if observer != self.core.controller.observer_enabled:
+            self.core.command("set_observer", {"enabled": observer})
 
     # -- results -----------------------------------------------------------------------
     def _evaluate(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

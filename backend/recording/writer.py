@@ -101,11 +101,12 @@ class SessionRecorder:
         clock: Callable[[], float] = time.monotonic,
         queue_size: int = 200_000,
         chunk_bytes: int = CHUNK_BYTES,
+        epoch_offset_s: float | None = None,
     ) -> None:
         self.path = path
         self.clock = clock
         # log times on the epoch clock, so that the file means something outside this bench
-        self.epoch_offset_s = time.time() - clock()
+        self.epoch_offset_s = time.time() - clock() if epoch_offset_s is None else epoch_offset_s
         self.counters: dict[str, TopicCounters] = {}
         self._queue: queue.Queue[tuple[str, Any, float | None] | None] = queue.Queue(
             maxsize=queue_size
@@ -258,6 +259,13 @@ class SessionRecorder:
             try:
                 report = self._reports.recv()
             except (EOFError, OSError):  # the writer is gone
+                if not self._stopping and self.problem is None:
+                    self._process.join(1.0)
+                    self.problem = (
+                        f"the writer process ended unexpectedly (exit code "
+                        f"{self._process.exitcode}): nothing more is recorded"
+                    )
+                    log.error("recorder %s: %s", self.path.name, self.problem)
                 self._final.set()
                 break
             with self._lock:
@@ -337,6 +345,7 @@ class _SessionWriter:
         self.opening = opening
         self.reports = reports
         self.epoch_offset_s = opening.epoch_offset_s
+        self.offset_ns = round(opening.epoch_offset_s * 1e9)
         self.file = opening.path.open("r+b")
         self.writer = Writer(
             self.file, chunk_size=opening.chunk_bytes, compression=CompressionType.ZSTD
@@ -360,7 +369,8 @@ class _SessionWriter:
         self.file.flush()
 
     def ns(self, t_s: float) -> int:
-        return max(0, round((t_s + self.epoch_offset_s) * 1e9))
+        # in integers: the epoch's 1.8e18 ns would round a float sum to a quarter microsecond
+        return max(0, round(t_s * 1e9) + self.offset_ns)
 
     def write(self, topic: str, sample: Any, offered_s: float | None) -> None:
         try:
