@@ -352,6 +352,8 @@ function renderController(msg) {
   text($("timing"), `${t.rate_hz.toFixed(1)} Hz of ${t.nominal_rate_hz.toFixed(0)} · jitter p50 ${t.jitter_ms.p50.toFixed(3)} ` +
     `p99 ${t.jitter_ms.p99.toFixed(3)} max ${t.jitter_ms.max.toFixed(3)} ms · overruns ${t.overruns}`);
   const tendons = c.tendon_cmd_mm || [null, null];
+  // a replay's seek sends the clock back: the last PLOT_WINDOW_S start again from there
+  if (history.length && msg.t < history[history.length - 1][0]) history.length = 0;
   history.push([msg.t, c.reference_deg, c.measured_deg, truth ? truth.bend_deg : null, c.error_deg,
     c.u_c_deg, c.observer && c.observer.enabled ? c.u_d_deg : null, tendons[0], tendons[1]]);
   while (history.length && history[0][0] < msg.t - PLOT_WINDOW_S) history.shift();
@@ -458,6 +460,8 @@ function connect() {
     renderAxes(msg.axes || []);
     renderShapes(msg.shapes || []);
     renderRecording(msg.recording || null, msg.t);
+    noteTopics(msg);
+    renderReplay(msg.replay || null);
   };
   socket.onclose = () => {
     text($("link"), "reconnecting…");
@@ -955,6 +959,7 @@ async function refreshRecordings() {
   recListing = list;
   $("rec-list").querySelector("tbody").replaceChildren(...list.recordings.map(recordingRow));
   $("rec-none").hidden = list.recordings.length > 0;
+  updateAb(list.recordings);
 }
 
 $("rec-form").addEventListener("submit", async (ev) => {
@@ -1030,6 +1035,778 @@ $("rec-confirm").addEventListener("close", async () => {
   } catch (err) { sayRec(`not deleted: ${err.message}`, true); }
   refreshRecordings();
 });
+
+// ---- Timeline plots (issue 8): a field over a whole session from the series endpoints, as a
+// min/max band with the last value of each bin, and the samples themselves once a zoom window
+// is short enough (the server decides: `full_rate`). The data are drawn once onto a cached
+// canvas; the play head and a zoom drag are painted over it, so a telemetry frame costs a blit.
+const PLOT_PAD = { left: 52, right: 10, top: 10, bottom: 20 };
+const MIN_ZOOM_PX = 5;  // a shorter drag is a click, not a window
+const MIN_WINDOW_S = 0.005;
+const MAX_PLOT_BINS = 2000;  // about one bin per pixel; the server allows 5000
+
+function errText(err) {
+  return err.detail !== undefined ? `${err.detail} (HTTP ${err.status})` : err.message;
+}
+
+function niceStep(span, count) {
+  const raw = span / Math.max(1, count);
+  const p = 10 ** Math.floor(Math.log10(raw));
+  for (const m of [1, 2, 5]) if (m * p >= raw) return m * p;
+  return 10 * p;
+}
+
+function tickText(v, step) {
+  const digits = Math.min(6, Math.max(0, -Math.floor(Math.log10(step) + 1e-9)));
+  return (Math.abs(v) < step / 1e6 ? 0 : v).toFixed(digits);
+}
+
+class TimelinePlot {
+  // onZoom(t0_s, t1_s): the operator dragged a window across the plot (times on its axis)
+  constructor(canvas, onZoom) {
+    this.canvas = canvas;
+    this.onZoom = onZoom;
+    this.layers = [];  // {label, colour, width, offset_s, data: a series answer}
+    this.view = null;  // [t0_s, t1_s] shown
+    this.events = [];  // {t_s, label}
+    this.playhead = null;
+    this.drag = null;  // {x0, x1}, CSS px
+    this.base = document.createElement("canvas");
+    this.baseValid = false;
+    this.queued = false;
+    canvas.addEventListener("pointerdown", (ev) => this.down(ev));
+    canvas.addEventListener("pointermove", (ev) => this.move(ev));
+    canvas.addEventListener("pointerup", (ev) => this.up(ev));
+    canvas.addEventListener("pointercancel", () => { this.drag = null; this.request(); });
+    new ResizeObserver(() => this.invalidate()).observe(canvas);
+  }
+
+  // bins to ask for: about one per pixel of the plot area
+  bins() {
+    const w = this.canvas.clientWidth - PLOT_PAD.left - PLOT_PAD.right;
+    return Math.max(50, Math.min(MAX_PLOT_BINS, Math.round(w)));
+  }
+
+  setData(layers, view) {
+    this.layers = layers;
+    this.view = view;
+    const full = layers.length > 0 && layers.every((l) => l.data.full_rate);
+    this.canvas.dataset.fullRate = String(full);
+    this.canvas.dataset.series = String(layers.filter((l) => l.data.t_s.length > 0).length);
+    this.canvas.dataset.window = `${view[0].toFixed(3)},${view[1].toFixed(3)}`;
+    this.canvas.dataset.fetches = String(Number(this.canvas.dataset.fetches || 0) + 1);
+    this.invalidate();
+  }
+
+  setEvents(events) { this.events = events; this.invalidate(); }
+
+  setPlayhead(t_s) {
+    if (t_s === this.playhead) return;
+    this.playhead = t_s;
+    this.request();
+  }
+
+  invalidate() { this.baseValid = false; this.request(); }
+
+  request() {
+    if (this.queued) return;
+    this.queued = true;
+    requestAnimationFrame(() => { this.queued = false; this.paint(); });
+  }
+
+  area(w, h) {
+    return { left: PLOT_PAD.left, right: w - PLOT_PAD.right, top: PLOT_PAD.top, bottom: h - PLOT_PAD.bottom };
+  }
+
+  xOf(t_s, a) {
+    const [t0, t1] = this.view;
+    return a.left + ((t_s - t0) / (t1 - t0)) * (a.right - a.left);
+  }
+
+  tOf(px, a) {
+    const [t0, t1] = this.view;
+    return t0 + ((px - a.left) / (a.right - a.left)) * (t1 - t0);
+  }
+
+  // the value range of what is in view, padded
+  yRange() {
+    const [t0, t1] = this.view;
+    let lo = Infinity, hi = -Infinity;
+    for (const l of this.layers) {
+      const d = l.data;
+      const reach = d.full_rate ? 0 : d.bin_width_s;
+      for (let i = 0; i < d.t_s.length; i++) {
+        const t = d.t_s[i] + l.offset_s;
+        if (t + reach < t0 || t > t1) continue;
+        lo = Math.min(lo, d.min[i]);
+        hi = Math.max(hi, d.max[i]);
+      }
+    }
+    if (lo === Infinity) return [-1, 1];
+    if (hi - lo < 1e-9) { lo -= 0.5; hi += 0.5; }
+    const pad = 0.06 * (hi - lo);
+    return [lo - pad, hi + pad];
+  }
+
+  renderBase(w, h, dpr) {
+    const c = this.base;
+    c.width = Math.round(w * dpr);
+    c.height = Math.round(h * dpr);
+    const ctx = c.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, w, h);
+    ctx.font = "11px system-ui, sans-serif";
+    const a = this.area(w, h);
+    if (!this.view) {
+      this.canvas.dataset.points = "0";
+      return;
+    }
+    const [lo, hi] = this.yRange();
+    const y = (v) => a.bottom - ((v - lo) / (hi - lo)) * (a.bottom - a.top);
+    this.drawGrid(ctx, a, y, lo, hi);
+    ctx.save();
+    ctx.beginPath();
+    ctx.rect(a.left, a.top, a.right - a.left, a.bottom - a.top);
+    ctx.clip();
+    let points = 0;
+    for (const l of this.layers) points += this.drawLayer(ctx, l, a, y);
+    this.drawEvents(ctx, a);
+    ctx.restore();
+    ctx.strokeStyle = "#d9dde3";
+    ctx.lineWidth = 1;
+    ctx.strokeRect(a.left + 0.5, a.top + 0.5, a.right - a.left - 1, a.bottom - a.top - 1);
+    this.canvas.dataset.points = String(points);
+  }
+
+  drawGrid(ctx, a, y, lo, hi) {
+    const [t0, t1] = this.view;
+    ctx.lineWidth = 1;
+    ctx.fillStyle = "#6b7280";
+    const tStep = niceStep(t1 - t0, (a.right - a.left) / 90);
+    ctx.textAlign = "center";
+    ctx.textBaseline = "top";
+    for (let k = Math.ceil(t0 / tStep); k * tStep <= t1 + 1e-9; k++) {
+      const px = Math.round(this.xOf(k * tStep, a)) + 0.5;
+      ctx.strokeStyle = "#eceef1";
+      ctx.beginPath(); ctx.moveTo(px, a.top); ctx.lineTo(px, a.bottom); ctx.stroke();
+      const label = tickText(k * tStep, tStep);
+      const half = ctx.measureText(label).width / 2;  // kept inside the canvas at the edges
+      ctx.fillText(label, Math.min(px, a.right + PLOT_PAD.right - half - 1), a.bottom + 4);
+    }
+    ctx.textAlign = "left";
+    ctx.fillText("t (s)", 4, a.bottom + 4);  // the unit in the corner, clear of the ticks
+    ctx.textAlign = "right";
+    const vStep = niceStep(hi - lo, (a.bottom - a.top) / 36);
+    ctx.textBaseline = "middle";
+    for (let k = Math.ceil(lo / vStep); k * vStep <= hi; k++) {
+      const py = Math.round(y(k * vStep)) + 0.5;
+      ctx.strokeStyle = k === 0 ? "#c3c8d0" : "#eceef1";
+      ctx.beginPath(); ctx.moveTo(a.left, py); ctx.lineTo(a.right, py); ctx.stroke();
+      ctx.fillText(tickText(k * vStep, vStep), a.left - 4, py);
+    }
+  }
+
+  // a layer's band (binned) and line; the number of points drawn
+  drawLayer(ctx, l, a, y) {
+    const d = l.data, n = d.t_s.length;
+    if (n === 0) return 0;
+    const [t0, t1] = this.view;
+    const mid = d.full_rate ? 0 : d.bin_width_s / 2;  // a bin is drawn at its middle
+    const t = (i) => d.t_s[i] + l.offset_s + mid;
+    let i0 = 0, i1 = n - 1;  // what is in view, and one point beyond each edge
+    while (i0 < n - 1 && t(i0 + 1) < t0) i0++;
+    while (i1 > i0 && t(i1 - 1) > t1) i1--;
+    if (!d.full_rate) {
+      ctx.globalAlpha = 0.22;
+      ctx.fillStyle = l.colour;
+      ctx.beginPath();
+      ctx.moveTo(this.xOf(t(i0), a), y(d.max[i0]));
+      for (let i = i0 + 1; i <= i1; i++) ctx.lineTo(this.xOf(t(i), a), y(d.max[i]));
+      for (let i = i1; i >= i0; i--) ctx.lineTo(this.xOf(t(i), a), y(d.min[i]));
+      ctx.closePath();
+      ctx.fill();
+      ctx.globalAlpha = 1;
+    }
+    ctx.strokeStyle = l.colour;
+    ctx.lineWidth = l.width || 1.5;
+    ctx.setLineDash(l.dash || []);
+    ctx.beginPath();
+    ctx.moveTo(this.xOf(t(i0), a), y(d.last[i0]));
+    for (let i = i0 + 1; i <= i1; i++) ctx.lineTo(this.xOf(t(i), a), y(d.last[i]));
+    ctx.stroke();
+    ctx.setLineDash([]);
+    return i1 - i0 + 1;
+  }
+
+  drawEvents(ctx, a) {
+    ctx.strokeStyle = "#b45309";
+    ctx.fillStyle = "#b45309";
+    ctx.lineWidth = 1;
+    ctx.textAlign = "left";
+    ctx.textBaseline = "top";
+    for (const e of this.events) {
+      const px = Math.round(this.xOf(e.t_s, a)) + 0.5;
+      if (px < a.left || px > a.right) continue;
+      ctx.setLineDash([3, 3]);
+      ctx.beginPath(); ctx.moveTo(px, a.top); ctx.lineTo(px, a.bottom); ctx.stroke();
+      ctx.setLineDash([]);
+      ctx.fillText(e.label, px + 3, a.top + 2);
+    }
+  }
+
+  paint() {
+    const canvas = this.canvas;
+    const w = Math.round(canvas.clientWidth), h = Math.round(canvas.clientHeight);
+    if (w === 0 || h === 0) return;  // hidden: painted when shown (the resize observer)
+    const dpr = window.devicePixelRatio || 1;
+    if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(h * dpr)) {
+      canvas.width = Math.round(w * dpr);
+      canvas.height = Math.round(h * dpr);
+      this.baseValid = false;
+    }
+    if (!this.baseValid) { this.renderBase(w, h, dpr); this.baseValid = true; }
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    ctx.drawImage(this.base, 0, 0);
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    const a = this.area(w, h);
+    if (this.view && this.playhead !== null) {
+      const px = this.xOf(this.playhead, a);
+      if (px >= a.left && px <= a.right) {
+        ctx.strokeStyle = "#b91c1c";
+        ctx.lineWidth = 2;
+        ctx.beginPath(); ctx.moveTo(px, a.top); ctx.lineTo(px, a.bottom); ctx.stroke();
+      }
+    }
+    canvas.dataset.playhead = this.playhead === null ? "" : this.playhead.toFixed(3);
+    if (this.drag) {
+      const x0 = Math.min(this.drag.x0, this.drag.x1), x1 = Math.max(this.drag.x0, this.drag.x1);
+      ctx.fillStyle = "rgba(31, 111, 235, 0.15)";
+      ctx.fillRect(x0, a.top, x1 - x0, a.bottom - a.top);
+      ctx.strokeStyle = "#1f6feb";
+      ctx.lineWidth = 1;
+      ctx.strokeRect(x0 + 0.5, a.top + 0.5, x1 - x0, a.bottom - a.top - 1);
+    }
+  }
+
+  pointerX(ev) {
+    const r = this.canvas.getBoundingClientRect();
+    const a = this.area(r.width, r.height);
+    return { px: ev.clientX - r.left, a };
+  }
+
+  down(ev) {
+    if (ev.button !== 0 || !this.view) return;
+    const { px, a } = this.pointerX(ev);
+    if (px < a.left || px > a.right) return;
+    this.drag = { x0: px, x1: px };
+    this.canvas.setPointerCapture(ev.pointerId);
+    ev.preventDefault();
+  }
+
+  move(ev) {
+    if (!this.drag) return;
+    const { px, a } = this.pointerX(ev);
+    this.drag.x1 = Math.min(Math.max(px, a.left), a.right);
+    this.request();
+  }
+
+  up(ev) {
+    if (!this.drag) return;
+    const { a } = this.pointerX(ev);
+    const x0 = Math.min(this.drag.x0, this.drag.x1), x1 = Math.max(this.drag.x0, this.drag.x1);
+    this.drag = null;
+    this.request();
+    if (x1 - x0 < MIN_ZOOM_PX) return;
+    let t0 = this.tOf(x0, a), t1 = this.tOf(x1, a);
+    if (t1 - t0 < MIN_WINDOW_S) {
+      const mid = (t0 + t1) / 2;
+      [t0, t1] = [mid - MIN_WINDOW_S / 2, mid + MIN_WINDOW_S / 2];
+    }
+    this.onZoom(t0, t1);
+  }
+}
+
+function binText(s) {
+  if (s >= 1) return `${s.toFixed(2)} s`;
+  return `${(s * 1000).toFixed(s >= 0.01 ? 0 : 1)} ms`;
+}
+
+function describeSeries(answers, view) {
+  const full = answers.every((d) => d.full_rate);
+  const samples = answers.reduce((n, d) => n + d.samples, 0);
+  const widest = Math.max(...answers.map((d) => d.bin_width_s));
+  const how = full ? "full rate" : `min/max per ${binText(widest)} bin`;
+  return `${how} · ${samples} samples · ${view[0].toFixed(3)}–${view[1].toFixed(3)} s`;
+}
+
+// What a timeline can show: a topic and a (dotted) field, or a few of one topic together.
+// The estimators and drives come from the telemetry (their topics are estimates/<name> and
+// devices/<name>); any other field is typed in ("other…").
+const CONTROLLER_FIELDS = [
+  ["reference_deg", "reference (deg)", "#d62728"],
+  ["measured_deg", "measured (deg)", "#1f77b4"],
+  ["command_deg", "command (deg)", "#ff7f0e"],
+  ["error_deg", "error (deg)", "#9467bd"],
+  ["u_c_deg", "u_c, PID (deg)", "#8c564b"],
+  ["u_d_deg", "u_d, observer (deg)", "#e377c2"],
+  ["tendon_cmd_mm.0", "tendon + command (mm)", "#17becf"],
+  ["tendon_cmd_mm.1", "tendon − command (mm)", "#7f7f7f"],
+];
+const PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b"];
+const CUSTOM = "custom";
+const telemetryNames = { estimators: [], shapes: [], axes: [], key: "" };
+
+function noteTopics(msg) {
+  const estimators = (msg.angles || []).map((a) => a.name);
+  const shapes = (msg.shapes || []).map((s) => s.name);
+  const axes = (msg.axes || []).map((a) => a.name);
+  const key = [estimators, shapes, axes].map((l) => l.join(",")).join("|");
+  if (key === telemetryNames.key) return;
+  Object.assign(telemetryNames, { estimators, shapes, axes, key });
+  fillTimelineChoices();
+  fillAbSeriesChoices();
+}
+
+function one(topic, field, label, colour) {
+  return { value: `${topic}|${field}`, label: `${topic}: ${label}`, series: [{ topic, field, label, colour }] };
+}
+
+// estimates: the names given (their angle); devices: the drives among the topics given
+function fieldChoices(estimators, axes, combined) {
+  const choices = [];
+  if (combined) {
+    const rmc = CONTROLLER_FIELDS.slice(0, 3);
+    choices.push({
+      value: "controller|reference_deg,measured_deg,command_deg",
+      label: "controller: reference, measured, command",
+      series: rmc.map(([field, label, colour], i) =>
+        ({ topic: "controller", field, label, colour, width: i === 0 ? 2 : 1.5 })),
+    });
+  }
+  for (const [field, label, colour] of CONTROLLER_FIELDS) choices.push(one("controller", field, label, colour));
+  estimators.forEach((n, i) => choices.push(one(`estimates/${n}`, "angle_deg", "angle (deg)", PALETTE[i % PALETTE.length])));
+  for (const n of axes) {
+    choices.push(one(`devices/${n}`, "position", "position", "#2ca02c"));
+    choices.push(one(`devices/${n}`, "current_a", "current (A)", "#8c564b"));
+  }
+  choices.push({ value: CUSTOM, label: "other…", series: [] });
+  return choices;
+}
+
+function fillChoices(select, choices, fallback) {
+  const values = choices.map((c) => c.value);
+  const keep = values.includes(select.value) ? select.value : fallback;
+  if ([...select.options].map((o) => o.value).join("\n") !== values.join("\n")) {
+    select.replaceChildren(...choices.map((c) => el("option", { value: c.value }, c.label)));
+  }
+  select.value = keep;
+  select.choices = choices;
+}
+
+// the series a select stands for; for "other…", the typed topic and field (null: not given)
+function chosenSeries(select, topicInput, fieldInput) {
+  if (select.value !== CUSTOM) {
+    const c = (select.choices || []).find((x) => x.value === select.value);
+    return c ? c.series : null;
+  }
+  const topic = topicInput.value.trim(), field = fieldInput.value.trim();
+  if (!topic || !field) return null;
+  return [{ topic, field, label: `${topic}: ${field}`, colour: PALETTE[0] }];
+}
+
+// ---- Replay (issue 8), shown only on a served replay. Whether the server replays is read from
+// the telemetry (its snapshots carry `replay`), so a live bench is never asked and its console
+// shows no 404. The play head follows the telemetry (~30 Hz); commands go to /api/replay/*.
+const SEEK_HOLD_MS = 3000;  // the scrubber shows a requested position until the replay is there
+const CONTROL_HOLD_MS = 600;  // a control just changed ignores the telemetry this long
+const SEEK_LANDED_S = 0.01;
+const replay = {
+  shown: false,
+  status: null,  // the latest telemetry's replay status (no events)
+  events: [],
+  dragging: false,
+  seek: null,  // {t_s, what, at}
+  held: { rate: 0, loop: 0 },
+};
+const tl = { plot: new TimelinePlot($("tl-plot"), (t0, t1) => zoomTimeline(t0, t1)), view: null, token: 0 };
+
+function sayReplay(message, isError = false) { sayIn("replay-message", message, isError); }
+
+function rateText(rate) { return rate === "max" ? "as fast as possible" : `${rate}×`; }
+
+function rateValue(rate) { return rate === "max" ? "max" : String(rate); }
+
+function renderReplay(r) {
+  const panel = $("replay-panel");
+  if (!r) {
+    if (panel.dataset.mode !== "live") {
+      panel.dataset.mode = "live";
+      panel.hidden = true;
+      replay.shown = false;
+    }
+    return;
+  }
+  replay.status = r;
+  if (!replay.shown) {
+    replay.shown = true;
+    panel.hidden = false;
+    panel.dataset.mode = "replay";
+    text($("replay-file"), r.file);
+    const scrub = $("replay-scrub");
+    scrub.max = String(r.duration_s);
+    loadReplayEvents();
+    loadTimeline();
+  }
+  renderReplayControls(r);
+}
+
+async function loadReplayEvents() {
+  try {
+    const s = await api("GET", "/api/replay");
+    replay.events = s.events;
+    renderReplayEvents(s.duration_s);
+  } catch (err) {
+    sayReplay(`cannot read the session's events: ${errText(err)}`, true);
+  }
+}
+
+function renderReplayEvents(duration_s) {
+  const events = replay.events;
+  const marks = events.map((e, i) => {
+    const pct = duration_s > 0 ? (100 * e.t_s) / duration_s : 0;
+    const title = `${e.label} at ${e.t_s.toFixed(3)} s${e.note ? `: ${e.note}` : ""} (click to go there)`;
+    return el("button", { type: "button", class: "mark", title, "aria-label": title,
+      style: `left: ${Math.min(100, Math.max(0, pct)).toFixed(3)}%`, dataset: { index: String(i), label: e.label } });
+  });
+  $("replay-marks").replaceChildren(...marks);
+  $("replay-events").replaceChildren(...events.map((e, i) => el("li", { dataset: { index: String(i) } },
+    el("button", { type: "button", dataset: { index: String(i), label: e.label }, title: "go to this event" }, e.label),
+    el("span", { class: "at" }, `${e.t_s.toFixed(3)} s`), el("span", { class: "muted" }, e.note || ""))));
+  $("replay-events-none").hidden = events.length > 0;
+  text($("replay-events-count"), `(${events.length})`);
+  tl.plot.setEvents(events);
+}
+
+function renderReplayControls(r) {
+  const now = performance.now();
+  let shown = r.position_s;
+  if (replay.seek) {
+    const landed = Math.abs(r.position_s - replay.seek.t_s) < SEEK_LANDED_S;
+    if (landed) sayReplay(`at ${replay.seek.what}`);
+    if (landed || now - replay.seek.at > SEEK_HOLD_MS) replay.seek = null;
+    else shown = replay.seek.t_s;
+  }
+  const scrub = $("replay-scrub");
+  if (!replay.dragging) {
+    text($("replay-clock"), `${r.position_s.toFixed(3)} s / ${r.duration_s.toFixed(3)} s`);
+    if (Number(scrub.value) !== shown) scrub.value = String(shown);
+  }
+  scrub.dataset.position = r.position_s.toFixed(3);
+  const play = $("replay-play");
+  text(play, r.playing ? "Pause" : "Play");
+  play.dataset.playing = String(r.playing);
+  play.title = r.playing ? "hold the session here" : (r.at_end ? "play again from the start" : "play on from here");
+  const rate = $("replay-rate");
+  if (now > replay.held.rate && document.activeElement !== rate) {
+    const v = rateValue(r.rate);
+    if (![...rate.options].some((o) => o.value === v)) rate.append(el("option", { value: v }, `${v}×`));
+    if (rate.value !== v) rate.value = v;
+  }
+  const loop = $("replay-loop");
+  if (now > replay.held.loop && loop.checked !== r.loop) loop.checked = r.loop;
+  const state = r.playing ? "playing" : (r.at_end ? "at the end" : "paused");
+  const achieved = r.playing ? `, keeping ${r.achieved_rate.toFixed(2)}×` : "";
+  let status = `${state} · rate ${rateText(r.rate)}${achieved} · loop ${r.loop ? "on" : "off"} · ` +
+    `${r.ticks} ticks since the start or the last seek`;
+  if (r.refused_commands.length) status += ` · refused on this bench: ${r.refused_commands.join("; ")}`;
+  text($("replay-status"), status);
+  $("replay-status").classList.toggle("refused", r.refused_commands.length > 0);
+  for (const li of $("replay-events").children) {
+    const e = replay.events[Number(li.dataset.index)];
+    li.classList.toggle("passed", !!e && e.t_s <= r.position_s + 1e-6);
+  }
+  tl.plot.setPlayhead(shown);
+}
+
+async function replaySeek(body, t_s, what) {
+  // said first: the telemetry may show the replay there before this answer comes back
+  replay.seek = { t_s, what, at: performance.now() };
+  sayReplay(`going to ${what}…`);
+  try {
+    await api("POST", "/api/replay/seek", body);
+  } catch (err) {
+    replay.seek = null;
+    sayReplay(`seek to ${what} refused: ${errText(err)}`, true);
+  }
+}
+
+function seekEvent(index) {
+  const e = replay.events[index];
+  if (e) replaySeek({ event: index }, e.t_s, `“${e.label}” (${e.t_s.toFixed(3)} s)`);
+}
+
+// POST a command whose answer is the replay's status; `then` words the outcome
+async function replayCommand(path, body, refused, then) {
+  try {
+    const s = await api("POST", `/api/replay/${path}`, body);
+    sayReplay(then(s));
+    return s;
+  } catch (err) {
+    sayReplay(`${refused}: ${errText(err)}`, true);
+    return null;
+  }
+}
+
+$("replay-play").addEventListener("click", () => {
+  const playing = replay.status && replay.status.playing;
+  if (playing) replayCommand("pause", undefined, "pause refused", (s) => `paused at ${s.position_s.toFixed(3)} s`);
+  else replayCommand("play", undefined, "play refused", (s) => `playing at ${rateText(s.rate)}`);
+});
+
+$("replay-rate").addEventListener("change", async () => {
+  const v = $("replay-rate").value;
+  replay.held.rate = Infinity;
+  await replayCommand("rate", { rate: v === "max" ? "max" : Number(v) }, "rate not changed",
+    (s) => `rate ${rateText(s.rate)}`);
+  replay.held.rate = performance.now() + CONTROL_HOLD_MS;
+});
+
+$("replay-loop").addEventListener("change", async () => {
+  const loop = $("replay-loop").checked;
+  replay.held.loop = Infinity;
+  await replayCommand("loop", { loop }, "loop not changed", (s) => `loop ${s.loop ? "on" : "off"}`);
+  replay.held.loop = performance.now() + CONTROL_HOLD_MS;
+});
+
+$("replay-seek-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  const t = numberOrNull($("replay-time"));
+  if (t === null) { sayReplay("type a time in seconds from the session's start", true); return; }
+  replaySeek({ t_s: t }, t, `${t.toFixed(3)} s`);
+});
+
+// the scrubber seeks when let go (its change event), not at every pixel of a drag
+const scrub = $("replay-scrub");
+scrub.addEventListener("pointerdown", () => { replay.dragging = true; });
+scrub.addEventListener("input", () => {
+  replay.dragging = true;
+  text($("replay-clock"), `→ ${Number(scrub.value).toFixed(3)} s`);
+});
+scrub.addEventListener("change", () => {
+  replay.dragging = false;
+  const t = Number(scrub.value);
+  replaySeek({ t_s: t }, t, `${t.toFixed(3)} s`);
+});
+for (const type of ["pointerup", "pointercancel"]) {
+  window.addEventListener(type, () => { replay.dragging = false; });
+}
+
+for (const id of ["replay-events", "replay-marks"]) {
+  $(id).addEventListener("click", (ev) => {
+    const b = ev.target.closest("button[data-index]");
+    if (b) seekEvent(Number(b.dataset.index));
+  });
+}
+
+function fillTimelineChoices() {
+  const choices = fieldChoices(telemetryNames.estimators, telemetryNames.axes, true);
+  fillChoices($("tl-series"), choices, choices[0].value);
+}
+
+async function loadTimeline() {
+  if (!replay.shown) return;
+  const select = $("tl-series");
+  $("tl-custom").hidden = select.value !== CUSTOM;
+  const series = chosenSeries(select, $("tl-topic"), $("tl-field"));
+  if (!series) {
+    sayIn("tl-message", select.value === CUSTOM ? "give a topic and a field, then Plot" : "", select.value === CUSTOM);
+    return;
+  }
+  const token = ++tl.token;
+  const view = tl.view;
+  const url = (s) => {
+    const q = new URLSearchParams({ topic: s.topic, field: s.field, bins: String(tl.plot.bins()) });
+    if (view) { q.set("start_s", view[0].toFixed(6)); q.set("end_s", view[1].toFixed(6)); }
+    return `/api/replay/series?${q}`;
+  };
+  text($("tl-info"), "loading…");
+  const got = await Promise.allSettled(series.map((s) => api("GET", url(s))));
+  if (token !== tl.token) return;  // a newer zoom or choice
+  const failed = got.map((g, i) => [g, series[i]]).filter(([g]) => g.status === "rejected");
+  sayIn("tl-message", failed.map(([g, s]) => `${s.topic} ${s.field}: ${errText(g.reason)}`).join(" · "),
+    failed.length > 0);
+  const layers = got.map((g, i) => (g.status === "fulfilled" ? { ...series[i], offset_s: 0, data: g.value } : null))
+    .filter((l) => l !== null);
+  if (!layers.length) { text($("tl-info"), ""); return; }
+  const shown = view || [Math.min(...layers.map((l) => l.data.start_s)), Math.max(...layers.map((l) => l.data.end_s))];
+  tl.plot.setData(layers, shown);
+  legend("tl-legend", layers);
+  text($("tl-info"), describeSeries(layers.map((l) => l.data), shown));
+}
+
+function zoomTimeline(t0, t1) {
+  const end = replay.status ? replay.status.duration_s : t1;
+  tl.view = [Math.max(0, t0), Math.min(end, t1)];
+  if (tl.view[1] - tl.view[0] < MIN_WINDOW_S) tl.view = [Math.max(0, tl.view[1] - MIN_WINDOW_S), tl.view[1]];
+  loadTimeline();
+}
+
+$("tl-series").addEventListener("change", () => {
+  $("tl-custom").hidden = $("tl-series").value !== CUSTOM;
+  if ($("tl-series").value !== CUSTOM) loadTimeline();
+  else sayIn("tl-message", "give a topic and a field, then Plot");
+});
+$("tl-plot-custom").addEventListener("click", () => loadTimeline());
+$("tl-whole").addEventListener("click", () => { tl.view = null; loadTimeline(); });
+
+// ---- A/B (issue 8): the same field of two finished sessions on one plot, lined up on their
+// starts (start_epoch_s). By default a re-run and the session it re-ran (its metadata's
+// rerun_of), drawn as soon as the list shows both; otherwise the operator picks and compares.
+const AB_COLOURS = ["#1f77b4", "#d62728"];
+const ab = {
+  plot: new TimelinePlot($("ab-plot"), (t0, t1) => { ab.view = [t0, t1]; compareAb(); }),
+  rows: new Map(),  // finished sessions by id
+  epochs: new Map(),  // id -> start_epoch_s, from the last series fetched
+  view: null,
+  token: 0,
+  touched: false,  // the operator chose the sessions: no more defaults
+  defaulted: false,
+};
+
+function sayAb(message, isError = false) { sayIn("ab-message", message, isError); }
+
+function fillSessionSelect(select, rows, fallback) {
+  const ids = rows.map((r) => r.id);
+  const keep = ids.includes(select.value) ? select.value : fallback;
+  const options = rows.map((r) => el("option", { value: r.id }, `${r.id} (${durationText(r.duration_s)})`));
+  if ([...select.options].map((o) => o.textContent).join("\n") !== options.map((o) => o.textContent).join("\n")) {
+    select.replaceChildren(...options);
+  }
+  select.value = keep || "";
+}
+
+function fillAbSeriesChoices() {
+  const topics = new Set();
+  for (const id of [$("ab-a").value, $("ab-b").value]) {
+    const r = ab.rows.get(id);
+    if (r) for (const t of Object.keys(r.topics)) topics.add(t);
+  }
+  const shapes = new Set(telemetryNames.shapes);
+  const estimators = [...topics].filter((t) => t.startsWith("estimates/")).map((t) => t.slice(10))
+    .filter((n) => !shapes.has(n)).sort();
+  const axes = telemetryNames.axes.filter((n) => topics.has(`devices/${n}`));
+  fillChoices($("ab-series"), fieldChoices(estimators, axes, false), "controller|command_deg");
+}
+
+function updateAb(rows) {
+  const finished = rows.filter((r) => !r.running && !r.unfinished);
+  ab.rows = new Map(finished.map((r) => [r.id, r]));
+  // newest first: B the newest, A the one before it, until a re-run pair says otherwise
+  fillSessionSelect($("ab-a"), finished, finished.length > 1 ? finished[1].id : (finished[0] || {}).id);
+  fillSessionSelect($("ab-b"), finished, (finished[0] || {}).id);
+  fillAbSeriesChoices();
+  const enough = finished.length >= 2;
+  $("ab-compare").disabled = !enough;
+  $("ab-compare").title = enough ? "fetch both sessions and overlay them" : "disabled: needs two finished sessions";
+  if (!enough) text($("ab-info"), "needs two finished sessions");
+  else if ($("ab-info").textContent === "needs two finished sessions") text($("ab-info"), "");
+  if (!ab.touched && !ab.defaulted && enough) defaultAbPair(finished);
+}
+
+// the session `r` re-ran (the list carries it)
+function rerunOf(r) {
+  return r.rerun_of || null;
+}
+
+function defaultAbPair(finished) {
+  for (const r of finished) {
+    const of = rerunOf(r);
+    const original = of === null ? null : sessionIdOf(of);
+    if (original === null || !ab.rows.has(original)) continue;
+    $("ab-a").value = original;
+    $("ab-b").value = r.id;
+    ab.defaulted = true;
+    ab.view = null;
+    fillAbSeriesChoices();
+    compareAb();
+    return;
+  }
+}
+
+function abLabel(id) {
+  const r = ab.rows.get(id);
+  const of = r ? rerunOf(r) : null;
+  return of ? `${id} (re-run of ${sessionIdOf(of)})` : id;
+}
+
+async function compareAb() {
+  const ids = [$("ab-a").value, $("ab-b").value];
+  $("ab-custom").hidden = $("ab-series").value !== CUSTOM;
+  if (!ids[0] || !ids[1]) { sayAb("choose two finished sessions", true); return; }
+  if (ids[0] === ids[1]) { sayAb("choose two different sessions", true); return; }
+  const series = chosenSeries($("ab-series"), $("ab-topic"), $("ab-field"));
+  if (!series) { sayAb("give a topic and a field, then Compare", true); return; }
+  const s = series[0];
+  const token = ++ab.token;
+  const view = ab.view;
+  const known = ids.every((id) => ab.epochs.has(id));
+  const origin = known ? Math.min(...ids.map((id) => ab.epochs.get(id))) : 0;
+  const fetchOne = (id) => {
+    const q = new URLSearchParams({ topic: s.topic, field: s.field, bins: String(ab.plot.bins()) });
+    if (view && known) {
+      const off = ab.epochs.get(id) - origin;
+      const dur = ab.rows.has(id) ? ab.rows.get(id).duration_s : null;
+      const s0 = Math.max(0, view[0] - off), s1 = view[1] - off;
+      if (s1 <= 0 || (dur !== null && s0 >= dur)) return Promise.resolve(null);  // outside this one
+      q.set("start_s", s0.toFixed(6));
+      q.set("end_s", s1.toFixed(6));
+    }
+    return api("GET", `/api/recordings/${encodeURIComponent(id)}/series?${q}`);
+  };
+  text($("ab-info"), "loading…");
+  const got = await Promise.allSettled(ids.map(fetchOne));
+  if (token !== ab.token) return;
+  const failed = got.map((g, i) => [g, ids[i]]).filter(([g]) => g.status === "rejected");
+  sayAb(failed.map(([g, id]) => `${id}: ${errText(g.reason)}`).join(" · "), failed.length > 0);
+  for (const [i, g] of got.entries()) if (g.status === "fulfilled" && g.value) ab.epochs.set(ids[i], g.value.start_epoch_s);
+  const ok = got.map((g, i) => [g, ids[i], i]).filter(([g]) => g.status === "fulfilled");
+  if (!ok.length) { text($("ab-info"), ""); return; }
+  const epochs = ok.filter(([g]) => g.value).map(([g]) => g.value.start_epoch_s);
+  const zero = known ? origin : Math.min(...epochs);
+  const empty = { full_rate: true, bin_width_s: 0, samples: 0, start_s: 0, end_s: 0, t_s: [], min: [], max: [], last: [] };
+  const layers = ok.map(([g, id, i]) => ({
+    label: `${"AB"[i]}: ${abLabel(id)}`, colour: AB_COLOURS[i], width: i === 0 ? 2 : 1.5, session: id,
+    offset_s: g.value ? g.value.start_epoch_s - zero : 0, data: g.value || empty,
+  }));
+  const drawn = layers.filter((l) => l.data.t_s.length || l.data.end_s > l.data.start_s);
+  const shown = view && known ? view : [Math.min(...drawn.map((l) => l.offset_s + l.data.start_s)),
+    Math.max(...drawn.map((l) => l.offset_s + l.data.end_s))];
+  if (!(shown[1] > shown[0])) { text($("ab-info"), "nothing to show in this window"); return; }
+  ab.plot.setData(layers, shown);
+  $("ab-plot").dataset.sessions = layers.map((l) => l.session).join(",");
+  legend("ab-legend", layers);
+  text($("ab-info"), `${s.topic}: ${s.field} · ${describeSeries(layers.map((l) => l.data).filter((d) => d !== empty), shown)}`);
+}
+
+for (const id of ["ab-a", "ab-b"]) {
+  $(id).addEventListener("change", () => {
+    ab.touched = true;
+    ab.view = null;
+    fillAbSeriesChoices();
+    compareAb();
+  });
+}
+$("ab-series").addEventListener("change", () => {
+  $("ab-custom").hidden = $("ab-series").value !== CUSTOM;
+  if ($("ab-series").value !== CUSTOM) compareAb();
+  else sayAb("give a topic and a field, then Compare");
+});
+$("ab-compare").addEventListener("click", () => compareAb());
+$("ab-whole").addEventListener("click", () => { ab.view = null; compareAb(); });
+fillTimelineChoices();
+fillAbSeriesChoices();
 
 refreshRecordings();
 setInterval(refreshRecordings, REC_LIST_REFRESH_MS);
