@@ -192,7 +192,7 @@ def test_every_sample_kind_reads_back_as_it_went_in_and_in_file_order(
     recorded: Recorded, path: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     if path == "generic":  # the builder from the type hints alone, without msgspec's decoder
-        monkeypatch.setattr(reader_module, "_fast_decoder", lambda cls: None)
+        monkeypatch.setattr(reader_module, "fast_decoder", lambda cls: None)
     with SessionReader(recorded.path) as r:
         messages = list(r.messages())
     got = [(m.topic, m.sample) for m in messages]
