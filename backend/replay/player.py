@@ -11,12 +11,12 @@ shows what they would have commanded on the same sensor data (open loop: the rec
 does not answer new commands).
 
 Pacing maps session time to wall time at ``rate`` (0.1x and up, or ``math.inf``: as fast as
-possible). A seek restarts the pipeline (``BenchCore.restart_pipeline``) a second before the seek
-time, gives every device its latest sample there, puts the controller through the session's
-commands up to there, in order, at their times, and plays that second as fast as it can: every
+possible). A seek restarts the pipeline (``BenchCore.restart_pipeline``) ``WARMUP_S`` before
+the seek time, gives every device its latest sample there, puts the controller through the
+session's commands up to there, in order, at their times, and plays the warm-up fast: every
 view shows the latest of each topic at the seek time, and the estimators and the controller
 arrive there settled (a play from the start reproduces the recording exactly; after a seek the
-controller's integrator has had one second of history, not all of it).
+controller's integrator has had half a second of history, not all of it).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from hardware.clock import SimClock
 
 log = logging.getLogger(__name__)
 
-WARMUP_S = 1.0  # a seek restarts the pipeline this long before, to settle
+WARMUP_S = 0.5  # a seek restarts the pipeline this long before, to settle
 IDLE_PERIOD_S = 0.02  # paused: how often the core still answers commands and sends telemetry
 MIN_RATE = 0.1
 
