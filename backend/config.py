@@ -835,7 +835,7 @@ def _format_loc(loc: Iterable[int | str]) -> str:
     return out
 
 
-def _line_index(text: str) -> dict[tuple[int | str, ...], int]:
+def line_index(text: str) -> dict[tuple[int | str, ...], int]:
     """Map each key path of a YAML document to its 1-based line."""
     index: dict[tuple[int | str, ...], int] = {}
     try:
@@ -860,7 +860,7 @@ def _line_index(text: str) -> dict[tuple[int | str, ...], int]:
     return index
 
 
-def _line_for(index: dict[tuple[int | str, ...], int], loc: tuple[int | str, ...]) -> int | None:
+def line_for(index: dict[tuple[int | str, ...], int], loc: tuple[int | str, ...]) -> int | None:
     for n in range(len(loc), 0, -1):
         if loc[:n] in index:
             return index[loc[:n]]
@@ -887,7 +887,7 @@ def _read_yaml(path: Path) -> tuple[Any, dict[tuple[int | str, ...], int]]:
         raise ConfigError(
             [ConfigIssue(name, "", "expected a mapping of settings at the top level")]
         )
-    return data, _line_index(text)
+    return data, line_index(text)
 
 
 def _issues_from(
@@ -906,7 +906,7 @@ def _issues_from(
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown setting (check its spelling and indentation)"
-        issues.append(ConfigIssue(file, _format_loc(loc), msg, _line_for(index, loc)))
+        issues.append(ConfigIssue(file, _format_loc(loc), msg, line_for(index, loc)))
     return issues
 
 
@@ -935,7 +935,7 @@ def load_bench(path: str | Path, registry: Registry | None = None) -> Bench:
     issues: list[ConfigIssue] = []
 
     def issue(loc: tuple[int | str, ...], message: str) -> None:
-        issues.append(ConfigIssue(name, _format_loc(loc), message, _line_for(index, loc)))
+        issues.append(ConfigIssue(name, _format_loc(loc), message, line_for(index, loc)))
 
     needle_path = (path.parent / bench.needle).resolve()
     needle: NotchedNeedleConfig | None = None

@@ -9,6 +9,7 @@ from backend.cli import (
     fbg,
     fit,
     needle,
+    plan,
     recording,
     replay,
     serve,
@@ -36,6 +37,7 @@ def build() -> typer.Typer:
     app.add_typer(ultrasound.app, name="ultrasound")
     app.add_typer(experiment.app, name="experiment")
     app.add_typer(recording.app, name="recording")
+    app.add_typer(plan.app, name="plan")
     return app
 
 
