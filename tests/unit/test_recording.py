@@ -150,6 +150,9 @@ def test_an_existing_session_is_never_overwritten(tmp_path: Path) -> None:
     assert path.read_bytes() == b"precious"
 
 
+KILL_AFTER_WRITTEN = 2000  # messages the writer has reported written before the kill
+
+
 def _record_until_killed(path: str, ready: Any, writer_pid: Any) -> None:
     writer_module.FLUSH_EVERY_S = 0.05
     rec = SessionRecorder(Path(path), {"operator": "kill test"}, chunk_bytes=16 * 1024)
@@ -159,7 +162,9 @@ def _record_until_killed(path: str, ready: Any, writer_pid: Any) -> None:
         for topic, s in _samples(50):
             rec.offer(topic, s)
         k += 1
-        if k == 20:
+        # the writer process starts in its own time (its imports take a second or more on a
+        # loaded machine): the kill comes once it has written, not after so much offered
+        if sum(c["written"] for c in rec.stats().values()) >= KILL_AFTER_WRITTEN:
             ready.set()
         time.sleep(0.005)
 
@@ -173,8 +178,8 @@ def _kill_while_recording(path: Path, also_the_writer: bool) -> None:
     proc = ctx.Process(target=_record_until_killed, args=(str(path), ready, writer_pid))
     proc.start()
     try:
-        assert ready.wait(30.0)
-        time.sleep(0.5)
+        assert ready.wait(60.0)
+        time.sleep(0.3)  # a few more flushes: the last chunk is what a kill may cost
     finally:
         if also_the_writer and writer_pid.value:
             os.kill(writer_pid.value, signal.SIGKILL)
@@ -183,7 +188,7 @@ def _kill_while_recording(path: Path, also_the_writer: bool) -> None:
         proc.join(10.0)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_kill_9_then_repair_recovers_everything_up_to_the_last_chunk(tmp_path: Path) -> None:
     path = tmp_path / "killed.mcap"
     _kill_while_recording(path, also_the_writer=True)
@@ -200,7 +205,7 @@ def test_kill_9_then_repair_recovers_everything_up_to_the_last_chunk(tmp_path: P
                                           "--json"])  # fmt: skip
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
-    assert report["messages"] > 1000
+    assert report["messages"] >= KILL_AFTER_WRITTEN - 200  # at most the unflushed chunk lost
     with out.open("rb") as f:
         reader = make_reader(f)
         info = reader.get_summary()
@@ -222,7 +227,7 @@ def test_kill_9_then_repair_recovers_everything_up_to_the_last_chunk(tmp_path: P
     assert "no such file" in missing.output
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_when_its_owner_is_killed_the_writer_finishes_the_file(tmp_path: Path) -> None:
     path = tmp_path / "orphan.mcap"
     _kill_while_recording(path, also_the_writer=False)
@@ -236,7 +241,7 @@ def test_when_its_owner_is_killed_the_writer_finishes_the_file(tmp_path: Path) -
                 time.sleep(0.1)  # the writer is still finishing
     assert summary is not None
     assert summary.statistics is not None
-    assert summary.statistics.message_count > 1000
+    assert summary.statistics.message_count >= KILL_AFTER_WRITTEN  # all it had, and more
     with path.open("rb") as f:
         metadata = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert metadata["session_end"]["notes"] == writer_module.ORPHANED
