@@ -825,7 +825,7 @@ class Bench:
         raise KeyError(name)
 
 
-def _format_loc(loc: Iterable[int | str]) -> str:
+def format_loc(loc: Iterable[int | str]) -> str:
     out = ""
     for part in loc:
         if isinstance(part, int):
@@ -906,7 +906,7 @@ def _issues_from(
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown setting (check its spelling and indentation)"
-        issues.append(ConfigIssue(file, _format_loc(loc), msg, line_for(index, loc)))
+        issues.append(ConfigIssue(file, format_loc(loc), msg, line_for(index, loc)))
     return issues
 
 
@@ -935,7 +935,7 @@ def load_bench(path: str | Path, registry: Registry | None = None) -> Bench:
     issues: list[ConfigIssue] = []
 
     def issue(loc: tuple[int | str, ...], message: str) -> None:
-        issues.append(ConfigIssue(name, _format_loc(loc), message, line_for(index, loc)))
+        issues.append(ConfigIssue(name, format_loc(loc), message, line_for(index, loc)))
 
     needle_path = (path.parent / bench.needle).resolve()
     needle: NotchedNeedleConfig | None = None

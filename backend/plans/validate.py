@@ -33,7 +33,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from backend.config import Bench, FbgShapeEstimatorConfig, line_for
+from backend.config import Bench, FbgShapeEstimatorConfig, format_loc, line_for
 from backend.control.references import ReferenceSpec
 from backend.control.sysid import design_chirp
 from backend.plans.model import (
@@ -140,16 +140,6 @@ class PlanError(Exception):
 
 
 # -- problems ------------------------------------------------------------------------------
-def format_loc(loc: Sequence[int | str]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += f".{part}" if out else str(part)
-    return out
-
-
 @dataclass
 class _Found:
     path: str

@@ -42,6 +42,7 @@ import json
 import os
 import re
 import shutil
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from decimal import Decimal
@@ -370,7 +371,7 @@ class _Columns:
 
 
 # -- sinks ---------------------------------------------------------------------------------------
-class _Sink:
+class _Sink(ABC):
     """One output table, written to ``NAME.partial`` and renamed when complete."""
 
     def __init__(self, path: Path) -> None:
@@ -378,11 +379,11 @@ class _Sink:
         self.partial = path.with_name(path.name + ".partial")
         self.rows = 0
 
-    def write(self, row: list[Any]) -> None:
-        raise NotImplementedError
+    @abstractmethod
+    def write(self, row: list[Any]) -> None: ...
 
-    def _close(self) -> None:
-        raise NotImplementedError
+    @abstractmethod
+    def _close(self) -> None: ...
 
     def close(self) -> None:
         self._close()

@@ -12,8 +12,8 @@ import httpx
 import pytest
 import yaml
 
-from tests.conftest import ROOT, SIM, Served, chromium_path
-from tests.e2e.test_console import CHROMIUM_ARGS, POLL_MS
+from tests.conftest import ROOT, SIM, Served
+from tests.e2e.test_console import POLL_MS
 
 pytestmark = pytest.mark.e2e
 
@@ -59,21 +59,6 @@ def api(served_bench: Served) -> Iterator[httpx.Client]:
         _idle(client)
         yield client
         _idle(client)
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    path = chromium_path()
-    if path is None:
-        pytest.fail("Chromium is not installed: `make test` installs Debian's chromium with apt")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def _page(browser: Any, served: Served, errors: list[str]) -> Any:

@@ -16,8 +16,8 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from tests.conftest import ROOT, SIM, Served, chromium_path
-from tests.e2e.test_console import CHROMIUM_ARGS, POLL_MS
+from tests.conftest import ROOT, SIM, Served
+from tests.e2e.test_console import POLL_MS
 from tests.e2e.test_controller_console import WAIT_MS, _page, _wait_text
 
 pytestmark = pytest.mark.e2e
@@ -44,21 +44,6 @@ def api(served_bench: Served) -> Iterator[httpx.Client]:
             client.post(f"/api/recordings/{running}/stop", timeout=30.0)
     for path in _sessions_dir().glob(f"{PREFIX}*"):
         path.unlink()
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    path = chromium_path()
-    if path is None:
-        pytest.fail("Chromium is not installed: `make test` installs Debian's chromium with apt")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def _wait(page: Any, script: str, arg: Any = None) -> None:

@@ -23,7 +23,7 @@ import pytest
 
 from backend.replay.rerun import rerun
 from tests.conftest import Served, chromium_path, serving
-from tests.e2e.test_console import CHROMIUM_ARGS, POLL_MS
+from tests.e2e.test_console import POLL_MS
 from tests.e2e.test_controller_console import WAIT_MS, _wait_text
 from tests.replay_sessions import GAINS_2, em_bench, record_em_session
 
@@ -58,21 +58,6 @@ def replay_served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ReplaySe
     rerun(session, out, em_bench(tmp, "kp.yaml", gains={**GAINS_2, "kp": RERUN_KP}))
     with serving(tmp, "replay", str(session), "--no-viz", "--paused") as served:
         yield ReplayServed(served, session, out)
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    path = chromium_path()
-    if path is None:
-        pytest.fail("Chromium is not installed: `make test` installs Debian's chromium with apt")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def _page(browser: Any, url: str, errors: list[str], blank: str | None = None) -> Any:
