@@ -4,7 +4,8 @@ counts the bus counted live, read back with the `mcap` package itself."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,20 @@ def core(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[BenchCore]
         c.close()
 
 
+def written(core: BenchCore, topic: str) -> int:
+    status = core.snapshot(core.clock.now())["recording"]
+    return int(status["topics"].get(topic, {}).get("written", 0)) if status else 0
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
 def test_every_sample_of_the_bench_is_recorded(core: BenchCore, tmp_path: Path) -> None:
     core.run_for(0.5)
     before = {name: core.bus.topic(name).count for name in core.bus.names()}
@@ -44,7 +59,8 @@ def test_every_sample_of_the_bench_is_recorded(core: BenchCore, tmp_path: Path) 
     assert mark["recorded"] is True
     with pytest.raises(CommandError, match="label"):
         core.command("event", {"label": " "})
-    assert core.snapshot(core.clock.now())["recording"]["topics"]["controller"]["written"] > 0
+    # the writer is a process of its own and starts in its own (wall-clock) time
+    assert wait_until(lambda: written(core, "controller") > 0, 60.0), "nothing written"
     core.run_for(1.5)
     after = {name: core.bus.topic(name).count for name in core.bus.names()}
     summary = core.command("recording_stop", {"notes": "sine"})

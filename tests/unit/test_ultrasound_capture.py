@@ -74,10 +74,11 @@ def read_all(cap: UltrasoundCapture, timeout_s: float = 10.0) -> tuple[list[Fram
     pytest.fail(f"no error within {timeout_s} s; {len(frames)} frames, {cap.stats()}")
 
 
-def collect(cap: UltrasoundCapture, seconds: float) -> list[FrameSample]:
+def collect(cap: UltrasoundCapture, seconds: float, enough: int | None = None) -> list[FrameSample]:
+    """The frames drained for ``seconds``, or until there are ``enough``."""
     frames: list[FrameSample] = []
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and (enough is None or len(frames) < enough):
         frames += cap.drain()
         time.sleep(0.02)
     return frames
@@ -189,13 +190,16 @@ def test_missing_unreadable_and_wrong_size_sources(tmp_path: Path) -> None:
     path = write_video(tmp_path / "small.avi", [noise_frame(i) for i in range(3)])
     with opened(capture(str(path), playback="asap", expected_size_px=(640, 480))) as cap:
         frames, error = read_all(cap)
+        errors = [error]
+        if "has no readable frames" not in error:  # drained between the two reports
+            more, later = read_all(cap)
+            frames += more
+            errors.append(later)
         stats = cap.stats()
     assert frames == []
     assert stats.malformed_frames == 3
-    assert "160 x 120 px where 640 x 480 px were expected" in (stats.last_error or "") or (
-        "no readable frames" in error
-    )
-    assert "has no readable frames" in error
+    assert "160 x 120 px where 640 x 480 px were expected" in " ".join(errors)
+    assert "has no readable frames" in errors[-1]
 
 
 def test_nothing_serving_there_is_a_clear_connect_error() -> None:
@@ -315,7 +319,7 @@ def test_garbage_parts_are_skipped(world: Twin) -> None:
     with running(emu) as overrides, opened(capture(**overrides)) as cap:
         collect(cap, 0.3)
         emu.inject("garbage")
-        frames = collect(cap, 0.6)  # no error: one bad part is not a lost source
+        frames = collect(cap, 5.0, enough=8)  # no error: one bad part is not a lost source
         stats = cap.stats()
         assert cap.connected
     assert stats.read_failures == 1
