@@ -19,7 +19,7 @@ import math
 import re
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,6 +161,7 @@ class BenchCore:
         self._timing_cache: tuple[float, TimingStats] | None = None
         # what layers above the core add to the snapshot (a replay's position): key -> status
         self.snapshot_extras: dict[str, Callable[[], Any]] = {}
+        self.on_close: list[Callable[[], None]] = []  # what layers above do before close()
 
     def _build_pipeline(self) -> None:
         """The estimators, the controller and the drives' following state, as the bench file
@@ -311,6 +312,12 @@ class BenchCore:
 
     def close(self) -> None:
         """Make every drive safe, then release every device. Safe to call twice."""
+        hooks, self.on_close = self.on_close, []
+        for hook in hooks:  # the layers above first (a run aborts, its session stops)
+            try:
+                hook()
+            except Exception:
+                log.exception("a close hook failed")
         if self.recorder is not None:
             try:
                 self._stop_recording("the bench closed")
@@ -515,23 +522,34 @@ class BenchCore:
         (relative to the working directory), with the bench, needle and plant files attached."""
         if self.recorder is not None:
             raise CommandError(f"already recording to {self.recorder.path}", status=409)
+        name = str(args.get("name") or f"session-{time.strftime('%Y%m%d-%H%M%S')}")
+        metadata = {"operator": str(args.get("operator", "")), "notes": str(args.get("notes", ""))}
+        return self.start_recording(name, metadata)
+
+    def start_recording(
+        self, name: str, metadata: dict[str, str], attachments: Sequence[Attachment] = ()
+    ) -> dict[str, Any]:
+        """A new session ``name`` under ``server.data_dir/sessions`` (a run's, with its plan
+        attached)."""
         if self._finishing is not None and self._finishing[1].is_alive():
             raise CommandError(
                 f"the last session ({self._finishing[0].path.name}) is still being written",
                 status=409,
             )
-        name = str(args.get("name") or f"session-{time.strftime('%Y%m%d-%H%M%S')}")
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._\-]{0,100}", name):
             raise CommandError(f"session name {name!r}: letters, digits, '.', '_', '-'", 422)
         path = self.bench.data_path("sessions", f"{name}.mcap")
-        metadata = {"operator": str(args.get("operator", "")), "notes": str(args.get("notes", ""))}
         try:
-            return self.record_to(path, metadata)
+            return self.record_to(path, metadata, attachments=attachments)
         except FileExistsError:
             raise CommandError(f"a session named {name!r} exists already", status=409) from None
 
     def record_to(
-        self, path: Path, metadata: dict[str, str], epoch_offset_s: float | None = None
+        self,
+        path: Path,
+        metadata: dict[str, str],
+        epoch_offset_s: float | None = None,
+        attachments: Sequence[Attachment] = (),
     ) -> dict[str, Any]:
         """Record every topic of the bus into ``path`` (a new file), with this bench's files
         attached and ``metadata`` besides the bench's own; ``epoch_offset_s``: the epoch clock's
@@ -546,9 +564,12 @@ class BenchCore:
             **metadata,
         }
         attachments = [
-            Attachment(f"{role}/{ref}", "application/yaml", p.read_bytes())
-            for role, ref, p in self.bench.referenced_files()
-            if p.is_file()
+            *(
+                Attachment(f"{role}/{ref}", "application/yaml", p.read_bytes())
+                for role, ref, p in self.bench.referenced_files()
+                if p.is_file()
+            ),
+            *attachments,
         ]
         self.recorder = SessionRecorder(
             path, metadata, attachments, clock=self.clock.now, epoch_offset_s=epoch_offset_s

@@ -107,6 +107,23 @@ class FbgShapeEstimator:
             self._conn.close()
             self._conn = None
 
+    def set_reference(self, reference_nm: list[list[float]]) -> None:
+        """Measure the shifts from these unstrained peaks from now on (a baseline taken on the
+        bench: one list per channel, one peak per active area, in nm)."""
+        n_areas = len(self.needle.active_areas)
+        if len(reference_nm) != self.needle.channels or any(
+            len(ch) != n_areas or not all(math.isfinite(x) and x > 0 for x in ch)
+            for ch in reference_nm
+        ):
+            raise ValueError(
+                f"a reference for {self.name!r} is {self.needle.channels} channels x {n_areas} "
+                "finite, positive wavelengths in nm"
+            )
+        self._reference = np.array(reference_nm, dtype=np.float64)
+        if self._conn is not None:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                self._conn.send(("reference", self._reference))
+
     def update(self, sample: FbgSample) -> list[Any]:
         """Queue one peak set; returns nothing (results come from ``poll``)."""
         self.stats.received += 1

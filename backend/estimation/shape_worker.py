@@ -90,6 +90,9 @@ def worker_main(conn: Connection, spec: dict[str, Any]) -> None:
                 return
             if msg[0] == "stop":
                 return
+            if msg[0] == "reference":  # a new baseline: the solves from here on use it
+                spec["reference_nm"] = msg[1]
+                continue
             batch = msg[1]
             curv = fbg.curvatures_per_m(
                 batch["wavelengths_nm"], spec["reference_nm"], spec["calibration"]

@@ -94,10 +94,16 @@ def test_record_mark_stop_list_download_and_delete(api: httpx.Client, served_ben
     blank = api.post(f"/api/recordings/{sid}/events", json={"label": "  "})
     assert blank.status_code == 422
     assert api.post(f"/api/recordings/{sid}/events", json={"note": "x"}).status_code == 422
-    listing = api.get("/api/recordings").json()
-    assert listing["running"] == sid
-    live_row = next(r for r in listing["recordings"] if r["id"] == sid)
-    assert live_row["running"] is True
+    # the writer is a process of its own: what it has written shows once it has started
+    deadline = time.monotonic() + 30.0
+    while True:
+        listing = api.get("/api/recordings").json()
+        assert listing["running"] == sid
+        live_row = next(r for r in listing["recordings"] if r["id"] == sid)
+        assert live_row["running"] is True
+        if live_row["topics"]["controller"]["messages"] > 0 or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
     assert live_row["topics"]["controller"]["messages"] > 0
     assert (
         live_row["topics"]["controller"]["offered"] >= live_row["topics"]["controller"]["messages"]
