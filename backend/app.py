@@ -23,6 +23,7 @@ from backend.api import (
     plans,
     recordings,
     replay,
+    runs,
     shape,
     telemetry,
 )
@@ -32,6 +33,7 @@ from backend.core.link import CoreLink, CoreProcess, CoreUnavailableError, Telem
 from backend.experiments import track
 from backend.replay.devices import replay_registry
 from backend.replay.serve import ReplaySettings
+from backend.runs import install as install_runs
 from backend.settings import Settings
 from backend.twin.fbg_needle import FbgNeedleTruth
 from backend.viz.scene import VizServer
@@ -69,7 +71,7 @@ def create_app(settings: Settings) -> FastAPI:
         core = CoreProcess(
             bench.path,
             log_level=logging.getLevelName(settings.log_level.upper()),
-            installers=(track.install,) if replay is None else (),
+            installers=(track.install, install_runs) if replay is None else (),
             build=replay,
         )
         endpoints = await asyncio.to_thread(core.start)
@@ -125,6 +127,7 @@ def create_app(settings: Settings) -> FastAPI:
         plans.router,
         recordings.router,
         replay.router,
+        runs.router,
         axes.router,
         estimators.router,
         shape.router,

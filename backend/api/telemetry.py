@@ -28,6 +28,7 @@ FIELDS = (
     "angles",
     "recording",
     "replay",
+    "run",
 )
 
 
