@@ -133,6 +133,9 @@ class ResultRow(BaseModel):
     measured_mean_deg: float | None
     error_rms_deg: float | None
     samples: int = Field(description="controller periods measured")
+    result: dict[str, Any] | None = Field(
+        None, description="what a calibrate step found (a sysid's fitted plant)"
+    )
 
 
 class RunFiles(BaseModel):

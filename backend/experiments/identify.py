@@ -180,7 +180,7 @@ def identify(core: BenchCore, plan: SysidPlan | None = None) -> Identification:
         )
     _until_fresh(core, core.feedback)
     _until_fresh(core, estimator)
-    record = _Recorder(core, estimator)
+    record = ExcitationRecorder(core, estimator)
     try:
         _command(core, "excite", {"waveform": "constant", "offset_deg": plan.offset_deg})
         core.run_for(plan.settle_s)
@@ -192,7 +192,20 @@ def identify(core: BenchCore, plan: SysidPlan | None = None) -> Identification:
         _check_running(core, "the sweep")
     finally:
         record.stop()
-        _to_idle(core)
+        to_idle(core)
+    return conclude(core, plan, chirp, estimator, record, t0)
+
+
+def conclude(
+    core: BenchCore,
+    plan: SysidPlan,
+    chirp: Chirp,
+    estimator: str,
+    record: ExcitationRecorder,
+    t0: float,
+) -> Identification:
+    """Fit what ``record`` collected from the sweep that began at ``t0`` (the loop's work is
+    done: this may run on another thread)."""
     t_u, u, ref = record.commands(t0)
     t_y, y = record.measurements(t0)
     if t_y.size < MIN_MEASUREMENTS_PER_S * plan.duration_s:
@@ -254,7 +267,7 @@ def _with_truth(core: BenchCore, result: Identification) -> Identification:
     return replace(result, truth=truth, errors=errors)
 
 
-class _Recorder:
+class ExcitationRecorder:
     """Collects the applied command and the measurement from the bus while started."""
 
     def __init__(self, core: BenchCore, estimator: str) -> None:
@@ -327,7 +340,7 @@ def _check_running(core: BenchCore, during: str) -> None:
     )
 
 
-def _to_idle(core: BenchCore) -> None:
+def to_idle(core: BenchCore) -> None:
     """Stop and disarm whatever state the excitation left (a fault stays for the operator)."""
     for event in (Event.STOP, Event.DISARM):
         if core.controller.sm.can(event):

@@ -10,6 +10,7 @@ repeats it. Time is the step's *active* time: what it spent paused does not coun
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -18,6 +19,16 @@ import numpy as np
 
 from backend.control.references import ReferenceSpec
 from backend.control.states import State
+from backend.experiments.identify import (
+    ExcitationRecorder,
+    Identification,
+    IdentificationError,
+    SysidPlan,
+    conclude,
+    excitation,
+    measured_estimator,
+    to_idle,
+)
 from backend.plans.model import (
     CalibrateStep,
     EventStep,
@@ -29,6 +40,7 @@ from backend.plans.model import (
     RecordStopStep,
     SetReferenceStep,
     SpinStep,
+    SysidOptions,
     WaitAngleStep,
     WaitOperatorStep,
 )
@@ -94,6 +106,7 @@ class StepStats:
         self.sum_deg = 0.0
         self.sum_sq_err = 0.0
         self.reference_deg: float | None = None
+        self.result: dict[str, Any] | None = None  # what a calibration found
 
     def add(self, r: ControlRecord) -> None:
         if r.measured_deg is None or not math.isfinite(r.measured_deg):
@@ -113,6 +126,7 @@ class StepStats:
             if n and self.reference_deg is not None
             else None,
             "samples": n,
+            "result": self.result,
         }
 
 
@@ -422,6 +436,91 @@ class FbgBaseline(StepRunner):
         self.ctx.unsubscribe(self.topic, self._on_fbg)
 
 
+class Sysid(StepRunner):
+    """A system identification inside a plan (seed 000 section 2.4, ``needlebench sysid``'s
+    procedure): the bend command held at the offset for ``settle_s``, then the chirp, open loop,
+    recorded; then the controller idle again, the second-order plant fitted off the loop's
+    thread and given to the disturbance observer as its nominal plant. Paused mid-sweep, it
+    starts over on resume (a sweep with a gap in it identifies nothing)."""
+
+    def begin(self, now: float) -> None:
+        step = self.c.step
+        assert isinstance(step, CalibrateStep)
+        o = step.sysid or SysidOptions()
+        self.plan = SysidPlan(
+            offset_deg=float(o.offset_deg),
+            start_hz=float(o.start_hz),
+            end_hz=float(o.end_hz),
+            duration_s=float(step.measuring_s),
+            amplitude_deg=None if o.amplitude_deg is None else float(o.amplitude_deg),
+            envelope=o.envelope,
+            method=o.method,
+            settle_s=float(o.settle_s),
+            estimator=step.estimator,
+        )
+        core = self.ctx.core
+        try:
+            self.chirp = excitation(core.bench, self.plan)
+            self.estimator = measured_estimator(core, self.plan.estimator)
+        except (IdentificationError, ValueError) as exc:
+            raise StepFailedError(str(exc)) from None
+        state = self.ctx.controller_state()
+        if state is not State.IDLE:
+            raise StepFailedError(
+                f"an identification starts from idle; the controller is {state.value}"
+            )
+        self.record = ExcitationRecorder(core, self.estimator)
+        self._restart(0.0)
+
+    def _restart(self, active_s: float) -> None:
+        self.record.stop()
+        self.record = ExcitationRecorder(self.ctx.core, self.estimator)
+        self._phase, self._since = "settle", active_s
+        self._pending_restart = False
+        self.ctx.command("excite", {"waveform": "constant", "offset_deg": self.plan.offset_deg})
+        self._fit: concurrent.futures.Future[Identification] | None = None
+
+    def poll(self, now: float, active_s: float) -> bool:
+        if self._pending_restart:
+            self._restart(active_s)
+        p = self.plan
+        if self._phase == "settle" and active_s - self._since >= p.settle_s:
+            self.record.start()
+            self._t0 = now
+            self.ctx.command("excite", self.chirp.command())
+            self._phase, self._since = "sweep", active_s
+        elif self._phase == "sweep" and active_s - self._since >= p.duration_s + p.tail_s:
+            self.record.stop()
+            to_idle(self.ctx.core)
+            pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sysid-fit")
+            self._fit = pool.submit(
+                conclude, self.ctx.core, p, self.chirp, self.estimator, self.record, self._t0
+            )
+            pool.shutdown(wait=False)
+            self._phase = "fit"
+        elif self._phase == "fit" and self._fit is not None and self._fit.done():
+            try:
+                result = self._fit.result()
+            except (IdentificationError, ValueError) as exc:
+                raise StepFailedError(f"the fit: {exc}") from None
+            ctl = self.ctx.core.controller
+            plant = result.plant(identified=f"{result.describe()} (run step {self.c.path})")
+            self.ctx.command(
+                "set_observer",
+                {"enabled": ctl.observer_enabled, "plant": plant.model_dump(mode="json")},
+            )
+            self.stats.result = result.fit.as_dict()
+            return True
+        return False
+
+    def resume(self, now: float) -> None:
+        if self._phase != "fit":
+            self._pending_restart = True
+
+    def cancel(self, now: float) -> None:
+        self.record.stop()
+
+
 RUNNERS: dict[str, Callable[[RunContext, ConcreteStep], StepRunner]] = {
     "set_reference": SetReference,
     "ramp": Ramp,
@@ -440,12 +539,7 @@ RUNNERS: dict[str, Callable[[RunContext, ConcreteStep], StepRunner]] = {
 def runner_for(ctx: RunContext, c: ConcreteStep) -> StepRunner:
     step = c.step
     if isinstance(step, CalibrateStep):
-        if step.what == "fbg_baseline":
-            return FbgBaseline(ctx, c)
-        raise StepFailedError(
-            "calibrate sysid runs as its own experiment (POST /api/experiments/sysid or "
-            "`needlebench sysid`), not inside a plan yet"
-        )
+        return FbgBaseline(ctx, c) if step.what == "fbg_baseline" else Sysid(ctx, c)
     return RUNNERS[step.step](ctx, c)
 
 

@@ -307,3 +307,30 @@ def test_bad_requests_are_refused_clearly(core: BenchCore) -> None:
     assert core.command("queue_remove", {"id": item["id"]})["id"] == item["id"]
     with pytest.raises(CommandError, match="no run"):
         core.command("run_status", {"id": "run-x"})
+
+
+def test_a_system_identification_step_fits_and_sets_the_observers_plant(core: BenchCore) -> None:
+    plan = {
+        "name": "identify",
+        "steps": [
+            {
+                "step": "calibrate",
+                "what": "sysid",
+                "duration_s": 4.0,
+                "sysid": {"start_hz": 1.0, "end_hz": 4.0, "settle_s": 0.5},
+            }
+        ],
+    }
+    run_id = start(core, plan)
+    engine = engine_of(core)
+    run_until(core, lambda: engine.run is None, timeout_s=30.0)
+    detail = core.command("run_status", {"id": run_id})
+    assert detail["outcome"] == "completed", detail["error"]
+    fit = detail["results"][0]["result"]
+    assert fit["gain"] > 0  # the wiring, not the fit's quality (test_sysid_bench: 60-120 s)
+    plant = core.controller.plant  # the observer's nominal plant is the one identified
+    assert plant is not None
+    assert plant.gain == pytest.approx(fit["gain"])
+    assert plant.natural_frequency_hz == pytest.approx(fit["natural_frequency_hz"])
+    assert "run step steps[0]" in plant.identified
+    assert core.controller.state is State.IDLE
