@@ -24,6 +24,7 @@ from backend.api import (
     recordings,
     replay,
     runs,
+    schemas,
     shape,
     telemetry,
 )
@@ -134,5 +135,6 @@ def create_app(settings: Settings) -> FastAPI:
         telemetry.router,
     ):
         app.include_router(router)
+    schemas.document_error_bodies(app)
     app.mount("/", StaticFiles(directory=settings.static_path(), html=True), name="console")
     return app

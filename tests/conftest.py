@@ -15,6 +15,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -34,6 +35,22 @@ def sim_clock_bench_file(tmp: Path) -> Path:
 
     path = tmp / "sim-clock.yaml"
     path.write_text(yaml.safe_dump(sim_clock_data(load_bench(SIM)), sort_keys=False))
+    return path
+
+
+def sim_bench_file(tmp: Path, **server: Any) -> Path:
+    """The shipped simulated bench as a file under ``tmp`` that writes its data there too, its
+    ``server`` section updated with ``server`` (its needle files still the shipped ones)."""
+    import yaml
+
+    data = yaml.safe_load(SIM.read_text())
+    data["needle"] = str((SIM.parent / data["needle"]).resolve())
+    for est in data.get("estimators", []):
+        if "needle" in est:
+            est["needle"] = str((SIM.parent / est["needle"]).resolve())
+    data["server"] = {**data["server"], "data_dir": str(tmp / "data"), **server}
+    path = tmp / "bench.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
 

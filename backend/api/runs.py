@@ -154,10 +154,6 @@ class Refused(BaseModel):
     detail: str
 
 
-class PlanRefused(BaseModel):
-    detail: dict[str, Any] = Field(description="message, and the plan's report")
-
-
 REFUSED: dict[int | str, dict[str, Any]] = {
     409: {"model": Refused, "description": "not possible in the engine's present state"}
 }
@@ -190,7 +186,9 @@ def _detail(raw: dict[str, Any]) -> RunDetail:
     status_code=201,
     response_model=QueueItem,
     summary="Add a plan to the queue",
-    responses={422: {"model": PlanRefused, "description": "the plan has problems"}},
+    responses={
+        422: {"description": "the plan has problems: detail is {message, report} (every one)"}
+    },
 )
 async def add(
     runtime: RuntimeDep,

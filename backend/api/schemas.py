@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+from fastapi import FastAPI
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.config import PidGainsConfig, PlantModelConfig
@@ -243,3 +244,30 @@ class MoveRequest(BaseModel):
     model_config = {"json_schema_extra": {"examples": [{"position": 2.0}]}}
 
     position: float = Field(description="absolute target in the axis unit, at the profile speed")
+
+
+def document_error_bodies(app: FastAPI) -> None:
+    """FastAPI documents every 422 as the request's validation errors (a list). Ours also
+    answer a message (a limit broken, a device missing) or an object (a plan's report): the
+    document says so, so that a client generated from it reads every answer."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        errors = schema.get("components", {}).get("schemas", {}).get("HTTPValidationError")
+        if errors is not None:
+            errors["properties"]["detail"] = {
+                "title": "Detail",
+                "description": "the validation errors; or what is wrong, in words; or an "
+                "object saying it (a plan's report)",
+                "anyOf": [
+                    {"type": "array", "items": {"$ref": "#/components/schemas/ValidationError"}},
+                    {"type": "string"},
+                    {"type": "object"},
+                ],
+            }
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
