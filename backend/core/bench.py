@@ -162,6 +162,8 @@ class BenchCore:
         # what layers above the core add to the snapshot (a replay's position): key -> status
         self.snapshot_extras: dict[str, Callable[[], Any]] = {}
         self.on_close: list[Callable[[], None]] = []  # what layers above do before close()
+        # who may act now: a guard returns why a command is refused (a run owns the bench)
+        self.command_guards: list[Callable[[str, dict[str, Any]], str | None]] = []
 
     def _build_pipeline(self) -> None:
         """The estimators, the controller and the drives' following state, as the bench file
@@ -743,6 +745,10 @@ class BenchCore:
         if name not in ACTING_COMMANDS:  # handlers above the core act through these
             return self._command(now, name, args)
         try:
+            for guard in self.command_guards:
+                refusal = guard(name, args)
+                if refusal is not None:
+                    raise CommandError(refusal)
             result = self._command(now, name, args)
         except CommandError as exc:
             self._publish_command(now, name, args, str(exc))

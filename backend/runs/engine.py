@@ -70,6 +70,11 @@ TELEMETRY_EVENTS = 20
 MAX_QUEUE = 100
 
 
+RUN_OWNS = frozenset(
+    {"set_reference", "excite", "set_gains", "set_observer", "set_feedback", "axis"}
+)
+
+
 class EngineError(Exception):
     """A request the engine refuses; ``status`` is the HTTP status to answer with."""
 
@@ -124,6 +129,7 @@ class RunContext:
         self.engine = engine
 
     def command(self, name: str, args: dict[str, Any], check: bool = True) -> dict[str, Any]:
+        self.engine.acting = True
         try:
             return self.core.command(name, args)
         except CommandError as exc:
@@ -131,6 +137,8 @@ class RunContext:
                 log.warning("run: %s refused: %s", name, exc)
                 return {}
             raise StepFailedError(f"the bench refused {name}: {exc}") from None
+        finally:
+            self.engine.acting = False
 
     def follow(self, spec: ReferenceSpec) -> None:
         """Close the loop on ``spec`` (arming and starting the controller as needed)."""
@@ -233,7 +241,20 @@ class RunEngine:
         self._queue_ids = itertools.count(1)
         self._run_ids = itertools.count(1)
         self._writers: list[threading.Thread] = []
+        self.acting = False  # the engine's own command is under way
         core.bus.subscribe("controller", self._on_control)
+        core.command_guards.append(self._guard)
+
+    def _guard(self, name: str, args: dict[str, Any]) -> str | None:
+        """While a run is active it owns the bench: an operator may stop, pause or e-stop the
+        controller (interlocks the run answers), not set references, gains or move axes."""
+        if self.acting or self.state not in ACTIVE or name not in RUN_OWNS:
+            return None
+        assert self.run is not None
+        return (
+            f"run {self.run.id} ({self.run.item.plan.name!r}) is {self.state.value} and owns the "
+            f"bench: {name} is refused until it ends (pause, stop or abort it)"
+        )
 
     # -- the queue -------------------------------------------------------------------------
     def add(self, args: dict[str, Any]) -> dict[str, Any]:

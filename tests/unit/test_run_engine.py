@@ -118,6 +118,18 @@ def test_a_plan_runs_to_completion_with_a_results_table(core: BenchCore, tmp_pat
     assert saved["plan"]["name"] == "hold"
 
 
+def test_a_run_owns_the_bench_while_it_is_active(core: BenchCore) -> None:
+    start(core, hold_plan(hold_s=0.5))
+    engine = engine_of(core)
+    run_until(core, lambda: current_kind(core) == "hold")
+    with pytest.raises(CommandError, match="owns the bench: set_reference is refused"):
+        core.command("set_reference", {"waveform": "constant", "offset_deg": 3.0})
+    with pytest.raises(CommandError, match="owns the bench"):
+        core.command("set_gains", {"kp": 1.0, "ki": 0.0, "kd": 0.0})
+    run_until(core, lambda: engine.run is None)
+    core.command("set_reference", {"waveform": "constant", "offset_deg": 3.0})  # its own again
+
+
 def test_pause_at_the_boundary_then_resume(core: BenchCore) -> None:
     start(core, hold_plan(hold_s=1.0))
     engine = engine_of(core)
