@@ -11,11 +11,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, HTTPException
+from fastapi import APIRouter, Body, HTTPException, Request
 
 from backend.api.deps import RuntimeDep
+from backend.config import Bench
 from backend.plans import Plan, PlanReport, validate_plan
 from backend.plans.model import HOLD_EXAMPLE, SWEEP_EXAMPLE
+from backend.plans.validate import validate_plan_text
 
 router = APIRouter(tags=["plans"])
 
@@ -43,20 +45,59 @@ BODY_EXAMPLES: dict[str, Any] = {
 }
 
 
+YAML_TYPES = frozenset({"application/yaml", "application/x-yaml", "text/yaml", "text/x-yaml"})
+YAML_EXAMPLE = """name: hold 10 deg
+steps:
+  - step: set_reference
+    reference: {waveform: constant, offset_deg: 10.0}
+  - step: hold
+    duration_s: 5.0
+"""
+# the plan as YAML text too (the console sends its editor's text as it is): documented beside
+# the JSON body FastAPI describes
+YAML_BODY: dict[str, Any] = {
+    "requestBody": {
+        "content": {
+            "application/yaml": {
+                "schema": {"type": "string", "description": "a plan file's text"},
+                "example": YAML_EXAMPLE,
+            }
+        }
+    }
+}
+
+
+def plan_report(request: Request, body: Any, bench: Bench) -> PlanReport:
+    """The report on a plan body: JSON data, or YAML (or JSON) text that FastAPI handed over
+    as bytes (problems then name their lines in it). Any other body is refused (422)."""
+    if not isinstance(body, bytes):
+        return validate_plan(body, bench)
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media not in YAML_TYPES:
+        raise HTTPException(
+            422, "the body must be a JSON plan (application/json) or its YAML (application/yaml)"
+        )
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError:
+        raise HTTPException(422, "the YAML body is not UTF-8 text") from None
+    return validate_plan_text(text, bench)
+
+
 @router.post(
     "/api/plans/validate",
     response_model=PlanReport,
     summary="Check a plan against the bench",
-    responses={422: {"description": "the body is not JSON"}},
+    responses={422: {"description": "the body is neither a JSON plan nor YAML text"}},
+    openapi_extra=YAML_BODY,
 )
 def validate(
+    request: Request,
     runtime: RuntimeDep,
     # Plan for the schema and the docs; any JSON is accepted and judged by the report
     body: Annotated[Plan | Any, Body(openapi_examples=BODY_EXAMPLES)],
 ) -> PlanReport:
     """Expand the plan's repeats and sweeps and check every concrete step against the bench's
     limits and devices; every problem is listed with its path (and the parameter values that
-    led there), not the first only."""
-    if isinstance(body, bytes):  # FastAPI hands over a body it could not read as JSON
-        raise HTTPException(422, "the body must be a JSON plan (content-type application/json)")
-    return validate_plan(body, runtime.bench)
+    led there, and its line in YAML text), not the first only."""
+    return plan_report(request, body, runtime.bench)

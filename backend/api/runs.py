@@ -12,14 +12,16 @@ import asyncio
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Body, HTTPException
+from fastapi import APIRouter, Body, HTTPException, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
 from backend.api.deps import Runtime, RuntimeDep, core_request
 from backend.api.experiments import inside
 from backend.api.plans import BODY_EXAMPLES as PLAN_EXAMPLES
-from backend.plans import Plan, PlanReport, validate_plan
+from backend.api.plans import YAML_BODY, plan_report
+from backend.plans import Plan
+from backend.plans.model import parse_plan_text
 
 router = APIRouter(tags=["runs"])
 
@@ -28,7 +30,7 @@ COMMAND_TIMEOUT_S = 5.0  # a large plan is parsed and expanded by the core
 
 # -- bodies and answers --------------------------------------------------------------------
 class QueueBody(BaseModel):
-    plan: Plan
+    plan: Plan = Field(description="as JSON; or send the plan's YAML text as the whole body")
 
 
 class PauseBody(BaseModel):
@@ -71,6 +73,7 @@ class QueueItem(BaseModel):
     plan: dict[str, Any]
     added_at_epoch_s: float
     step_count: int
+    estimated_duration_s: float | None = Field(None, description="at most (see the report)")
 
 
 class QueueList(BaseModel):
@@ -189,11 +192,13 @@ def _detail(raw: dict[str, Any]) -> RunDetail:
     responses={
         422: {"description": "the plan has problems: detail is {message, report} (every one)"}
     },
+    openapi_extra=YAML_BODY,
 )
 async def add(
+    request: Request,
     runtime: RuntimeDep,
     body: Annotated[
-        QueueBody,
+        QueueBody | Any,
         Body(
             openapi_examples={
                 k: {**v, "value": {"plan": v["value"]}}
@@ -205,7 +210,16 @@ async def add(
 ) -> QueueItem:
     """Validate the plan against the bench (every problem listed, as ``POST
     /api/plans/validate`` does) and queue it. ``POST /api/runs/start`` runs the queue."""
-    report: PlanReport = await asyncio.to_thread(validate_plan, body.plan, runtime.bench)
+    data: Any
+    if isinstance(body, bytes):
+        data = body
+    elif isinstance(body, QueueBody):
+        data = body.plan.model_dump(mode="json")
+    elif isinstance(body, dict) and "plan" in body:
+        data = body["plan"]
+    else:
+        raise HTTPException(422, 'the body is {"plan": <a plan>}, or the plan\'s YAML text')
+    report = await asyncio.to_thread(plan_report, request, data, runtime.bench)
     if not report.ok:
         raise HTTPException(
             422,
@@ -214,7 +228,19 @@ async def add(
                 "report": report.model_dump(mode="json"),
             },
         )
-    raw = await _request(runtime, "queue_add", {"plan": body.plan.model_dump(mode="json")})
+    plan = (
+        Plan.model_validate(parse_plan_text(data.decode(), "body", as_json=False)[0])
+        if isinstance(data, bytes)
+        else Plan.model_validate(data)
+    )
+    raw = await _request(
+        runtime,
+        "queue_add",
+        {
+            "plan": plan.model_dump(mode="json"),
+            "estimated_duration_s": report.estimated_duration_s,
+        },
+    )
     return QueueItem.model_validate(raw)
 
 

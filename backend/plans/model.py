@@ -477,7 +477,7 @@ STEP_ADAPTER: TypeAdapter[Action | RepeatStep | SweepStep] = TypeAdapter(Step)
 class PlanFileError(Exception):
     """A plan file that cannot be read or parsed: ``line`` when the parser knows it."""
 
-    def __init__(self, path: Path, message: str, line: int | None = None) -> None:
+    def __init__(self, path: Path | str, message: str, line: int | None = None) -> None:
         self.path, self.line = path, line
         super().__init__(f"{path}{f':{line}' if line else ''}: {message}")
         self.message = message
@@ -492,17 +492,24 @@ def read_plan_file(path: Path) -> tuple[Any, LineIndex]:
         raise PlanFileError(path, "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise PlanFileError(path, f"cannot read: {exc}") from None
-    if path.suffix.lower() == ".json":
+    return parse_plan_text(text, path, as_json=path.suffix.lower() == ".json")
+
+
+def parse_plan_text(text: str, source: Path | str, as_json: bool) -> tuple[Any, LineIndex]:
+    """The data of a plan's text (a file's, or a request body's; ``source`` names it in
+    errors) and, for YAML, the line of each key path. YAML is read by PyYAML here, whoever
+    wrote it: the console sends its editor's text as it is."""
+    if as_json:
         try:
             return json.loads(text), {}
         except json.JSONDecodeError as exc:
-            raise PlanFileError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
+            raise PlanFileError(source, f"not valid JSON: {exc.msg}", exc.lineno) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         problem = getattr(exc, "problem", None) or str(exc)
         raise PlanFileError(
-            path, f"not valid YAML: {problem}", mark.line + 1 if mark else None
+            source, f"not valid YAML: {problem}", mark.line + 1 if mark else None
         ) from None
     return data, line_index(text)

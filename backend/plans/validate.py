@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -59,6 +59,7 @@ from backend.plans.model import (
     WaitAngleStep,
     WaitOperatorStep,
     is_param,
+    parse_plan_text,
     read_plan_file,
     substitutable_fields,
 )
@@ -945,11 +946,25 @@ def _report(
 def validate_plan_file(path: Path, bench: Bench, max_steps: int = MAX_STEPS) -> PlanReport:
     """``validate_plan`` for a YAML or JSON file; problems name their lines. A file that
     cannot be read or parsed is a report with that one problem."""
+    return _validate_read(lambda: read_plan_file(path), str(path), bench, max_steps)
+
+
+def validate_plan_text(
+    text: str, bench: Bench, as_json: bool = False, max_steps: int = MAX_STEPS
+) -> PlanReport:
+    """``validate_plan`` for a plan's YAML (or JSON) text, a request body's: problems name
+    their lines in it."""
+    return _validate_read(lambda: parse_plan_text(text, "body", as_json), "body", bench, max_steps)
+
+
+def _validate_read(
+    read: Callable[[], tuple[Any, LineIndex]], source: str, bench: Bench, max_steps: int
+) -> PlanReport:
     try:
-        data, lines = read_plan_file(path)
+        data, lines = read()
     except PlanFileError as exc:
         problems = _Problems(None)
-        problems.add(str(path), (), "file", exc.message, line=exc.line)
+        problems.add(source, (), "file", exc.message, line=exc.line)
         checker = _Checker(bench, problems, in_order=True)
         return _report(None, bench, problems, _Expansion(problems, max_steps), checker)
     return validate_plan(data, bench, max_steps, lines)

@@ -89,6 +89,7 @@ class QueueItem:
     plan: Plan
     steps: list[ConcreteStep]
     added_at_epoch_s: float
+    estimated_duration_s: float | None = None  # the validation's upper bound
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -97,6 +98,7 @@ class QueueItem:
             "plan": self.plan.model_dump(mode="json"),
             "added_at_epoch_s": self.added_at_epoch_s,
             "step_count": len(self.steps),
+            "estimated_duration_s": self.estimated_duration_s,
         }
 
 
@@ -269,7 +271,14 @@ class RunEngine:
             raise EngineError(f"not a plan: {exc.errors()[0]['msg']}", status=422) from None
         except PlanError as exc:
             raise EngineError(str(exc), status=422) from None
-        item = QueueItem(f"q-{next(self._queue_ids)}", plan, steps, time.time())
+        estimate = args.get("estimated_duration_s")
+        item = QueueItem(
+            f"q-{next(self._queue_ids)}",
+            plan,
+            steps,
+            time.time(),
+            float(estimate) if isinstance(estimate, int | float) else None,
+        )
         self.queue.append(item)
         return item.summary()
 

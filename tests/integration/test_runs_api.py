@@ -14,7 +14,7 @@ import httpx
 import pytest
 import websockets.sync.client as ws_client
 
-from tests.conftest import Served
+from tests.conftest import ROOT, Served
 
 
 def short_plan(hold_s: float = 0.6, name: str = "api hold") -> dict[str, Any]:
@@ -165,3 +165,22 @@ def test_refusals_say_why(api: httpx.Client) -> None:
     assert api.delete("/api/queue/q-999").status_code == 404
     assert api.get("/api/runs/run-nope").status_code == 404
     assert api.get("/api/queue").json()["items"] == []
+
+
+def test_a_plan_is_queued_from_its_yaml_text(api: httpx.Client) -> None:
+    text = (ROOT / "examples" / "plans" / "hold.yaml").read_text()
+    yaml_type = {"content-type": "application/yaml"}
+    bad = api.post("/api/queue", content=text.replace("10.0}", "80.0}").encode(), headers=yaml_type)
+    assert bad.status_code == 422
+    problem = bad.json()["detail"]["report"]["problems"][0]
+    assert problem["path"] == "steps[1].reference.offset_deg"
+    assert (
+        problem["line"]
+        == text.splitlines().index("    reference: {waveform: constant, offset_deg: 10.0}") + 1
+    )
+    item = api.post("/api/queue", content=text.encode(), headers=yaml_type)
+    assert item.status_code == 201, item.text
+    assert item.json()["name"] == "hold 10 deg"
+    assert item.json()["step_count"] == 7
+    assert item.json()["estimated_duration_s"] > 5.0
+    assert api.delete(f"/api/queue/{item.json()['id']}").status_code == 200

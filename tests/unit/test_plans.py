@@ -802,6 +802,34 @@ def test_api_validates_on_the_web_side(client: Any) -> None:
     assert "JSON" in r.json()["detail"]
 
 
+def test_api_reads_yaml_text_as_the_cli_does(client: Any) -> None:
+    """The console sends its editor's text: PyYAML reads it on the server, lines and all."""
+    yaml_type = {"content-type": "application/yaml"}
+    text = (ROOT / "examples" / "plans" / "hold.yaml").read_text()
+    r = client.post("/api/plans/validate", content=text.encode(), headers=yaml_type)
+    assert r.status_code == 200, r.text
+    assert r.json()["ok"]
+    assert r.json()["step_count"] == 7
+    broken = text.replace("offset_deg: 10.0", "offset_deg: 40.0").replace("2.0\n", "-2\n")
+    r = client.post("/api/plans/validate", content=broken.encode(), headers=yaml_type)
+    problems = r.json()["problems"]
+    by_path = {p["path"]: p["line"] for p in problems}
+    lines = text.splitlines()
+    assert "offset_deg: 10.0" in lines[by_path["steps[1].reference.offset_deg"] - 1]
+    assert "duration_s: 2.0" in lines[by_path["steps[5].duration_s"] - 1]
+    r = client.post("/api/plans/validate", content=b"steps: [a, b\n", headers=yaml_type)
+    assert r.status_code == 200
+    assert r.json()["problems"][0]["message"].startswith("not valid YAML")
+    assert r.json()["problems"][0]["line"] == 2
+    r = client.post("/api/plans/validate", content=b"\xff\xfe", headers=yaml_type)
+    assert r.status_code == 422
+    assert "UTF-8" in r.json()["detail"]
+    spec = client.get("/openapi.json").json()
+    assert (
+        "application/yaml" in spec["paths"]["/api/plans/validate"]["post"]["requestBody"]["content"]
+    )
+
+
 def test_api_documents_the_body_with_examples(client: Any) -> None:
     spec = client.get("/openapi.json").json()
     op = spec["paths"]["/api/plans/validate"]["post"]
