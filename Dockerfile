@@ -16,4 +16,6 @@ RUN pip install -e .
 
 # console + REST, and the viser 3D view
 EXPOSE 8000 8080
-CMD ["needlebench", "serve", "--host", "0.0.0.0"]
+# Bound to every address, the server refuses to start open: it prints an admin token once
+# (or set NEEDLEBENCH_OPERATOR_TOKEN, or tokens in the bench file: README, "Access control")
+CMD ["needlebench", "serve", "--host", "0.0.0.0", "--generate-token"]

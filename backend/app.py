@@ -9,11 +9,11 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from backend import __version__
 from backend.api import (
+    access,
     axes,
     controller,
     devices,
@@ -115,11 +115,8 @@ def create_app(settings: Settings) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.runtime = None
-    port = settings.port
-    origins = [f"http://127.0.0.1:{port}", f"http://localhost:{port}"] if port else []
-    app.add_middleware(
-        CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"]
-    )
+    # tokens and roles, the control lock and its watchdog, the audit log, CORS (api/access.py)
+    access.install(app, settings)
     for router in (
         health.router,
         devices.router,

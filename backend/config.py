@@ -19,6 +19,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SecretStr,
     TypeAdapter,
     ValidationError,
     model_validator,
@@ -738,11 +739,58 @@ class AxesConfig(_Model):
     spin: Identifier | None = Field(None, description="motor device spinning the shaft, deg")
 
 
+class AuthTokenConfig(_Model):
+    """One access token (``backend/api/access.py``): a name (what the audit log records, never
+    the token) and a role. Give the token through an environment variable (``token_env``): a
+    bench file is attached to every recorded session, so a token written in it travels along."""
+
+    name: Identifier
+    role: Literal["viewer", "operator", "admin"]
+    token: SecretStr | None = Field(None, description="the token itself (prefer token_env)")
+    token_env: str | None = Field(
+        None,
+        pattern=r"^[A-Za-z_][A-Za-z0-9_]*$",
+        description="the environment variable holding the token",
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> AuthTokenConfig:
+        if (self.token is None) == (self.token_env is None):
+            raise ValueError("give token_env (the variable holding the token) or token, not both")
+        return self
+
+
+class AuthConfig(_Model):
+    """Who may use the server and how (``backend/api/access.py``). No tokens and a loopback
+    bind: open, every local client is admin. Any other bind needs an operator or admin token."""
+
+    tokens: list[AuthTokenConfig] = Field(default_factory=list)
+    anonymous: Literal["none", "viewer"] = Field(
+        "none", description="what a request without a token may do when tokens are configured"
+    )
+    lock_timeout_s: float = Field(
+        3.0, gt=0, le=60, description="the control lock lapses, and motion halts, without heartbeat"
+    )
+    audit_log: str = Field("audit.jsonl", description="JSON lines, under data_dir")
+
+    @model_validator(mode="after")
+    def _unique_names(self) -> AuthConfig:
+        names = [t.name for t in self.tokens]
+        if len(set(names)) != len(names):
+            raise ValueError(f"token names must differ: {names}")
+        return self
+
+
 class ServerConfig(_Model):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     viser_port: int = Field(8080, ge=0, le=65535)
     data_dir: str = "data"
+    auth: AuthConfig = AuthConfig()
+    cors_origins: list[str] = Field(
+        default_factory=list,
+        description="browser origins allowed besides the console's own (http://host:port)",
+    )
 
 
 class BenchFile(_Model):

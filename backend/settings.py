@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = Path("configs/sim.yaml")
@@ -29,6 +29,8 @@ class Settings(BaseModel):
     static_dir: Path = Path("frontend_static")
     viz: bool = True
     log_level: str = "info"
+    # ``serve --generate-token``: an admin token for this run only (backend/api/access.py)
+    run_token: SecretStr | None = None
     # a served replay (``needlebench replay``): the session, and how it starts; ``config`` is
     # then its replay bench
     replay: Path | None = None

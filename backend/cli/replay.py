@@ -129,6 +129,7 @@ def _rerun(file: Path, config: Path | None, out: Path | None, as_json: bool) -> 
 def _serve(settings: Settings) -> None:
     import uvicorn
 
+    from backend.api.access_policy import AccessConfigError
     from backend.app import create_app
     from backend.cli.serve import serve_until_stopped
 
@@ -137,9 +138,13 @@ def _serve(settings: Settings) -> None:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     assert settings.port is not None
+    try:
+        web = create_app(settings)  # refuses an open server on a non-loopback address
+    except AccessConfigError as exc:
+        raise _fail(str(exc)) from None
     server = uvicorn.Server(
         uvicorn.Config(
-            create_app(settings),
+            web,
             host=settings.host or "127.0.0.1",
             port=settings.port,
             log_level=settings.log_level,

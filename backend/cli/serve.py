@@ -32,10 +32,24 @@ def serve(
     ] = None,
     log_level: Annotated[str, typer.Option(help="debug, info, warning, error")] = "info",
     no_viz: Annotated[bool, typer.Option("--no-viz", help="do not start the viser view")] = False,
+    generate_token: Annotated[
+        bool,
+        typer.Option(
+            "--generate-token",
+            help="make an admin token for this run and print it once (needed to bind a "
+            "non-loopback address when no operator token is configured)",
+        ),
+    ] = False,
 ) -> None:
-    """Serve the operator console, the REST API and the 3D view on a bench (simulated by default)."""
+    """Serve the operator console, the REST API and the 3D view on a bench (simulated by default).
+
+    Bound to loopback with no token configured, anyone on this machine is admin; any other
+    address needs a token (server.auth.tokens, NEEDLEBENCH_OPERATOR_TOKEN, or --generate-token).
+    """
     import uvicorn
 
+    from backend.api.access_policy import AccessConfigError
+    from backend.api.access_policy import generate_token as new_token
     from backend.app import create_app
 
     path = find_project_file(config)
@@ -45,7 +59,9 @@ def serve(
         raise _fail(f"invalid bench file:\n{exc}") from None
     bind_host = host or bench.file.server.host
     bind_port = bench.file.server.port if port is None else port
+    run_token = new_token() if generate_token else None
     settings = Settings(
+        run_token=run_token,
         config=path,
         host=bind_host,
         port=bind_port,
@@ -56,9 +72,15 @@ def serve(
     logging.basicConfig(
         level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
+    try:
+        web = create_app(settings)  # refuses an open server on a non-loopback address
+    except AccessConfigError as exc:
+        raise _fail(str(exc)) from None
+    if run_token is not None:
+        typer.echo(f"needlebench: admin token for this run (shown once): {run_token}")
     server = uvicorn.Server(
         uvicorn.Config(
-            create_app(settings),
+            web,
             host=bind_host,
             port=bind_port,
             log_level=log_level,
