@@ -99,6 +99,7 @@ Outcome = Literal["completed", "stopped", "aborted", "failed"]
 
 class RunSummary(BaseModel):
     id: str
+    queue_id: str | None = Field(None, description="the queue item the run was started from")
     plan_name: str
     state: str = Field(description="the engine's state while active, else 'finished'")
     outcome: Outcome | None

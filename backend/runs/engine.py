@@ -708,6 +708,7 @@ class RunEngine:
             current = {"index": run.index, "path": c.path, "kind": c.step.step, "params": c.params}
         return {
             "id": run.id,
+            "queue_id": run.item.id,
             "plan_name": run.item.plan.name,
             "state": self.state.value if active else "finished",
             "outcome": run.outcome if not active else None,
