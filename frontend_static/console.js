@@ -449,8 +449,7 @@ function drawPlot() {
 }
 
 function connect() {
-  const proto = location.protocol === "https:" ? "wss" : "ws";
-  socket = new WebSocket(`${proto}://${location.host}/ws/telemetry`);
+  socket = new WebSocket(window.needlebench.socketUrl("/ws/telemetry"));  // lock.js: with the token
   socket.onopen = () => { reconnectDelay = 250; text($("link"), "live"); };
   socket.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
@@ -462,6 +461,7 @@ function connect() {
     renderRecording(msg.recording || null, msg.t);
     noteTopics(msg);
     renderReplay(msg.replay || null);
+    window.needlebench.telemetry(msg);  // runs.js: the run panel
   };
   socket.onclose = () => {
     text($("link"), "reconnecting…");
