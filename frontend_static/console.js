@@ -1,7 +1,7 @@
-// needlebench operator console: REST for commands, /ws/telemetry for live state.
+// needlebench operator console: REST for commands, /ws/telemetry for live state (the DOM
+// helpers $, text, sayIn, el are dom.js's).
 "use strict";
 
-const $ = (id) => document.getElementById(id);
 const PLOT_WINDOW_S = 20;
 // one row per telemetry message: [t, reference, measured, true, error, u_c, u_d, tendon +, tendon -]
 const history = [];
@@ -11,8 +11,6 @@ let reconnectDelay = 250;
 function fmt(v, digits = 2, unit = "") {
   return v === null || v === undefined || Number.isNaN(v) ? "—" : `${v.toFixed(digits)}${unit}`;
 }
-
-function text(el, value) { if (el.textContent !== value) el.textContent = value; }
 
 // JSON in and out; a string body goes as it is, with the given content type (a CSV table)
 async function api(method, path, body, contentType = "application/json") {
@@ -72,17 +70,6 @@ const AXIS_ACTIONS = [
   ["reset", "Reset fault", "CiA 402 fault reset: back to switch on disabled if the cause is gone"],
   ["quick-stop", "Quick stop", "brake on the quick-stop ramp, then remove power"],
 ];
-
-function el(tag, attrs = {}, ...children) {
-  const node = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs)) {
-    if (k === "class") node.className = v;
-    else if (k === "dataset") Object.assign(node.dataset, v);
-    else node.setAttribute(k, v);
-  }
-  for (const c of children) node.append(c);
-  return node;
-}
 
 function hex(code) {
   return `0x${code.toString(16).toUpperCase().padStart(4, "0")}`;
@@ -565,12 +552,6 @@ function renderGains(gains) {
     const shown = String(gains[key]);
     if ($(id).value !== shown) $(id).value = shown;
   }
-}
-
-function sayIn(id, message, isError = false) {
-  const box = $(id);
-  box.textContent = message;
-  box.classList.toggle("error", isError);
 }
 
 $("gains-form").addEventListener("input", (ev) => {

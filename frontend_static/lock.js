@@ -7,19 +7,6 @@
 "use strict";
 
 (() => {
-  const $ = (id) => document.getElementById(id);
-
-  function text(node, value) { if (node.textContent !== value) node.textContent = value; }
-
-  function say(id, message, isError = false) {
-    const box = $(id);
-    box.textContent = message;
-    box.classList.toggle("error", isError);
-  }
-
-  function clockText(epochS) {
-    return epochS ? new Date(epochS * 1000).toLocaleTimeString() : "—";
-  }
 
   // ---- Credentials: the token (sessionStorage: this tab, until it closes) goes on every request
   // to this origin as the bearer header, and on the WebSocket as ?token=; the control lock's
@@ -114,7 +101,7 @@
     const had = token() !== null;
     $("login").hidden = false;
     const why = detail ? `: ${detail}` : "";
-    say("login-message", had ? `the server refused this tab's token (401${why}): give another`
+    sayIn("login-message", had ? `the server refused this tab's token (401${why}): give another`
       : res ? `this server asks for a token (401${why})` : "this server asks for a token", had);
     $("login-token").focus();
   }
@@ -135,11 +122,11 @@
   async function login(ev) {
     ev.preventDefault();
     const t = $("login-token").value.trim();
-    if (!t) { say("login-message", "paste the token the bench's operator gave you", true); return; }
+    if (!t) { sayIn("login-message", "paste the token the bench's operator gave you", true); return; }
     const headers = { Authorization: `Bearer ${t}` };
     let me = null;
     try { me = await (await nativeFetch("/api/auth", { headers })).json(); } catch (_) { me = null; }
-    if (!me || !me.authenticated) { say("login-message", "that token is not accepted", true); return; }
+    if (!me || !me.authenticated) { sayIn("login-message", "that token is not accepted", true); return; }
     await nativeFetch("/api/auth/session", { method: "POST", headers }).catch(() => null);
     store.set(TOKEN_KEY, t);
     location.reload();  // every panel starts again with the token, the WebSocket too

@@ -5,37 +5,13 @@
 
 (() => {
   const { api, store } = window.needlebench;
-  const $ = (id) => document.getElementById(id);
 
-  // ---- Small helpers, the same as console.js's (which keeps its own to itself)
-  function text(node, value) { if (node.textContent !== value) node.textContent = value; }
-
-  function say(id, message, isError = false) {
-    const box = $(id);
-    box.textContent = message;
-    box.classList.toggle("error", isError);
-  }
-
-  function el(tag, attrs = {}, ...children) {
-    const node = document.createElement(tag);
-    for (const [k, v] of Object.entries(attrs)) {
-      if (k === "class") node.className = v;
-      else if (k === "dataset") Object.assign(node.dataset, v);
-      else node.setAttribute(k, v);
-    }
-    for (const c of children) node.append(c);
-    return node;
-  }
-
+  // ---- Small helpers (dom.js has $, text, sayIn, el, clockText)
   function durationText(s) {
     if (s === null || s === undefined || !Number.isFinite(s)) return "—";
     if (s < 60) return `${Number(s.toFixed(1))} s`;
     if (s < 3600) return `${Math.floor(s / 60)} min ${Math.round(s % 60)} s`;
     return `${Math.floor(s / 3600)} h ${Math.round((s % 3600) / 60)} min`;
-  }
-
-  function clockText(epochS) {
-    return epochS ? new Date(epochS * 1000).toLocaleTimeString() : "—";
   }
 
   // ---- Plan editor: load a file or paste, Validate, Queue. The editor's text goes to the
@@ -56,7 +32,7 @@
   function editorText() {
     const source = $("plan-text").value;
     if (source.trim() !== "") return source;
-    say("plan-message", "the editor is empty: load a plan file or paste one", true);
+    sayIn("plan-message", "the editor is empty: load a plan file or paste one", true);
     return null;
   }
 
@@ -93,11 +69,11 @@
   async function validatePlan() {
     const source = editorText();
     if (source === null) return;
-    say("plan-message", "validating…");
+    sayIn("plan-message", "validating…");
     try {
       renderReport(source, await api("POST", "/api/plans/validate", source, PLAN_TYPE));
-      say("plan-message", "");
-    } catch (err) { say("plan-message", `not validated: ${err.message}`, true); }
+      sayIn("plan-message", "");
+    } catch (err) { sayIn("plan-message", `not validated: ${err.message}`, true); }
   }
 
   async function queuePlan() {
@@ -106,12 +82,12 @@
     try {
       const item = await api("POST", "/api/queue", source, PLAN_TYPE);
       const bound = item.estimated_duration_s === undefined ? "" : `, at most ${durationText(item.estimated_duration_s)}`;
-      say("plan-message", `queued ${item.id}: ${item.name} (${item.step_count} steps${bound})`);
+      sayIn("plan-message", `queued ${item.id}: ${item.name} (${item.step_count} steps${bound})`);
       refreshQueue();
     } catch (err) {
       const report = err.status === 422 && err.detail && err.detail.report;
       if (report) renderReport(source, report);
-      say("plan-message", `not queued: ${report ? err.detail.message || "the plan is not valid" : err.message}`, true);
+      sayIn("plan-message", `not queued: ${report ? err.detail.message || "the plan is not valid" : err.message}`, true);
     }
   }
 
@@ -123,8 +99,8 @@
       saveDraft();
       checked = null;
       $("plan-report").hidden = true;
-      say("plan-message", `loaded ${file.name}: Validate to check it against this bench`);
-    } catch (err) { say("plan-message", `cannot read ${file.name}: ${err.message}`, true); }
+      sayIn("plan-message", `loaded ${file.name}: Validate to check it against this bench`);
+    } catch (err) { sayIn("plan-message", `cannot read ${file.name}: ${err.message}`, true); }
   }
 
   // a click on a problem's line selects that line in the editor
@@ -162,7 +138,7 @@
       $("queue-list").querySelector("tbody").replaceChildren(...q.items.map(queueRow));
       $("queue-none").hidden = q.items.length > 0;
     } catch (err) {
-      say("queue-message", `cannot list the queue: ${err.message}`, true);
+      sayIn("queue-message", `cannot list the queue: ${err.message}`, true);
     } finally { queueLoading = false; }
     if (queueAgain) { queueAgain = false; refreshQueue(); }
   }
@@ -170,8 +146,8 @@
   async function removeQueued(id) {
     try {
       const item = await api("DELETE", `/api/queue/${encodeURIComponent(id)}`);
-      say("queue-message", `removed ${item.id}: ${item.name}`);
-    } catch (err) { say("queue-message", `not removed: ${err.message}`, true); }
+      sayIn("queue-message", `removed ${item.id}: ${item.name}`);
+    } catch (err) { sayIn("queue-message", `not removed: ${err.message}`, true); }
     refreshQueue();
   }
 
@@ -274,10 +250,10 @@
     renderButtons(lastRun);
     try {
       const status = await api("POST", `/api/runs/${RUN_REQUESTS[event]}`, body);
-      say("run-message", `${event}: the engine is ${status.state}`);
+      sayIn("run-message", `${event}: the engine is ${status.state}`);
       if (event === "start") refreshQueue();
     } catch (err) {
-      say("run-message", `${event} refused: ${err.message}`, true);
+      sayIn("run-message", `${event} refused: ${err.message}`, true);
     } finally {
       commandBusy = false;
       renderButtons(lastRun);
@@ -311,7 +287,7 @@
       $("runs-list").querySelector("tbody").replaceChildren(...runs.slice(-10).reverse().map(runRow));
       $("runs-none").hidden = runs.length > 0;
     } catch (err) {
-      if (err.status !== 404) say("run-message", `cannot list the runs: ${err.message}`, true);
+      if (err.status !== 404) sayIn("run-message", `cannot list the runs: ${err.message}`, true);
     }
   }
 
