@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
@@ -40,10 +41,15 @@ async def telemetry(ws: WebSocket) -> None:
         await ws.close(code=1013, reason="the bench is starting or stopping")
         return
     last_seq: int | None = None
+    period_s = 1.0 / SEND_HZ
+    next_s = time.monotonic()
     with contextlib.suppress(WebSocketDisconnect, ConnectionError, RuntimeError):
         while True:
             msg = runtime.mirror.message(FIELDS)
             if msg is not None and msg[0] != last_seq:
                 last_seq = msg[0]
                 await ws.send_text(msg[1])
-            await asyncio.sleep(1.0 / SEND_HZ)
+            # paced on deadlines (a fixed sleep after the send loses its time every period);
+            # behind (a slow client, a busy machine), it skips rather than bursts
+            next_s = max(next_s + period_s, time.monotonic())
+            await asyncio.sleep(next_s - time.monotonic())

@@ -3,7 +3,6 @@ headless with new parameters (software in the loop)."""
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
 import tempfile
@@ -127,11 +126,10 @@ def _rerun(file: Path, config: Path | None, out: Path | None, as_json: bool) -> 
 
 
 def _serve(settings: Settings) -> None:
-    import uvicorn
 
     from backend.api.access_policy import AccessConfigError
     from backend.app import create_app
-    from backend.cli.serve import serve_until_stopped
+    from backend.cli.serve import run_web
 
     logging.basicConfig(
         level=settings.log_level.upper(),
@@ -142,14 +140,5 @@ def _serve(settings: Settings) -> None:
         web = create_app(settings)  # refuses an open server on a non-loopback address
     except AccessConfigError as exc:
         raise _fail(str(exc)) from None
-    server = uvicorn.Server(
-        uvicorn.Config(
-            web,
-            host=settings.host or "127.0.0.1",
-            port=settings.port,
-            log_level=settings.log_level,
-            lifespan="on",
-        )
-    )
-    if not asyncio.run(serve_until_stopped(server)):
+    if not run_web(web, settings.host or "127.0.0.1", settings.port, settings.log_level):
         raise _fail("needlebench: the replay server did not start (see above)", status=1)

@@ -46,7 +46,6 @@ def serve(
     Bound to loopback with no token configured, anyone on this machine is admin; any other
     address needs a token (server.auth.tokens, NEEDLEBENCH_OPERATOR_TOKEN, or --generate-token).
     """
-    import uvicorn
 
     from backend.api.access_policy import AccessConfigError
     from backend.api.access_policy import generate_token as new_token
@@ -78,17 +77,28 @@ def serve(
         raise _fail(str(exc)) from None
     if run_token is not None:
         typer.echo(f"needlebench: admin token for this run (shown once): {run_token}")
+    if not run_web(web, bind_host, bind_port, log_level):
+        raise _fail("needlebench: the server did not start (see the messages above)", status=1)
+
+
+def run_web(web: object, host: str, port: int, log_level: str) -> bool:
+    """Serve ``web`` with uvicorn until stopped; False if it did not start. The telemetry
+    WebSocket is not compressed: per-message deflate is the web process's largest cost per
+    message (bench/ws_clients.py: 153 us of 198 with it, 45 without), once per client, for
+    1.7 instead of 4.8 kB, which loopback and a lab network carry easily."""
+    import uvicorn
+
     server = uvicorn.Server(
         uvicorn.Config(
-            web,
-            host=bind_host,
-            port=bind_port,
+            web,  # type: ignore[arg-type]
+            host=host,
+            port=port,
             log_level=log_level,
             lifespan="on",
+            ws_per_message_deflate=False,
         )
     )
-    if not asyncio.run(serve_until_stopped(server)):
-        raise _fail("needlebench: the server did not start (see the messages above)", status=1)
+    return asyncio.run(serve_until_stopped(server))
 
 
 async def serve_until_stopped(server: object) -> bool:

@@ -113,11 +113,22 @@ class LoopRunner:
         self._running = False
 
     def run(self, until_s: float | None = None, realtime_priority: int = 0) -> None:
+        """Tick until ``stop()`` or ``until_s``, at SCHED_FIFO ``realtime_priority`` if given
+        (the calling thread's scheduling is put back when it returns)."""
+        before = _scheduling() if realtime_priority > 0 else None
         if realtime_priority > 0 and not set_realtime_priority(realtime_priority):
             log.warning(
                 "SCHED_FIFO priority %d refused: the loop runs at normal priority",
                 realtime_priority,
             )
+        try:
+            self._run(until_s)
+        finally:
+            self._running = False
+            if before is not None:
+                _restore_scheduling(before)
+
+    def _run(self, until_s: float | None) -> None:
         clock, period, timing = self.clock, self.period_s, self.timing
         self._running = True
         t0 = clock.now()
@@ -142,12 +153,32 @@ class LoopRunner:
                 skip = math.floor((end - t0) / period) + 1 - k
                 timing.missed_deadlines += skip
                 k += skip
-        self._running = False
+
+
+def _scheduling() -> tuple[int, os.sched_param] | None:
+    try:
+        return os.sched_getscheduler(0), os.sched_getparam(0)
+    except (AttributeError, OSError):
+        return None
+
+
+def _restore_scheduling(before: tuple[int, os.sched_param] | None) -> None:
+    """Back to what the thread had: a caller that ran the loop for a while (a test, a
+    headless run) must not keep a real-time thread that starves everything else."""
+    if before is None:
+        return
+    policy = before[0] & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        os.sched_setscheduler(0, policy, before[1])
+    except (AttributeError, PermissionError, OSError):
+        log.warning("could not put the thread's scheduling back after the loop")
 
 
 def set_realtime_priority(priority: int) -> bool:
-    """Ask for SCHED_FIFO for the calling thread (threads it starts inherit it; processes it
-    spawns do not: SCHED_RESET_ON_FORK). False, and normal scheduling, if refused."""
+    """Ask for SCHED_FIFO for the calling thread. Processes it spawns do not inherit it
+    (SCHED_RESET_ON_FORK), and neither do the threads it starts afterwards (Linux resets a new
+    thread's policy under that flag too): drivers' threads run at normal priority. False, and
+    normal scheduling, if refused."""
     try:
         policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
         os.sched_setscheduler(0, policy, os.sched_param(priority))
