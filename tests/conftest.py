@@ -143,9 +143,11 @@ def serving(tmp: Path, *command: str) -> Iterator[Served]:
             proc.wait(10)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def served_bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    """One simulated bench served for the API and browser tests (start-up takes seconds)."""
+    """One simulated bench served for the API tests and one for the browser tests (start-up
+    takes seconds): per package, not per session, because a served bench takes most of a core
+    while it runs and the unit tests after them need it."""
     with serve(tmp_path_factory.mktemp("served")) as served:
         yield served
 
