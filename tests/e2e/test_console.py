@@ -39,6 +39,19 @@ def _blank_3d_view(page: Any, served: Served) -> None:
     )
 
 
+def put_reference(
+    api: httpx.Client, body: dict[str, object], timeout_s: float = 10.0
+) -> httpx.Response:
+    """Set a reference; on a loaded machine the feedback may be a moment stale after the test
+    before (the core refuses to close the loop then: 409 'no fresh feedback'), so ask again."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        r = api.put("/api/controller/reference", json=body)
+        if r.status_code != 409 or "no fresh feedback" not in r.text or time.monotonic() > deadline:
+            return r
+        time.sleep(0.1)
+
+
 def test_console_sets_a_reference_sees_the_angle_and_estops(served_bench: Served) -> None:
     path = chromium_path()
     if path is None:
@@ -191,7 +204,8 @@ def test_console_drives_panel_enables_jogs_and_shows_refusals(served_bench: Serv
 
             # while the bend controller runs it owns the tendons: their controls are disabled
             # and say why; idle again, they come back
-            r = api.put("/api/controller/reference", json={"waveform": "constant", "offset_deg": 0})
+            r = put_reference(api, {"waveform": "constant", "offset_deg": 0})
+            assert r.status_code == 200, r.text
             assert r.json()["state"] == "running", r.text
             try:
                 page.wait_for_function(
@@ -357,7 +371,8 @@ def test_console_switches_the_feedback_while_idle_only(served_bench: Served) -> 
             )
 
             # running: the switch is disabled and says why
-            r = api.put("/api/controller/reference", json={"waveform": "constant", "offset_deg": 0})
+            r = put_reference(api, {"waveform": "constant", "offset_deg": 0})
+            assert r.status_code == 200, r.text
             assert r.json()["state"] == "running", r.text
             try:
                 page.wait_for_function(
