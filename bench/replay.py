@@ -29,9 +29,12 @@ Figures (the replay ones each in a fresh process, so that peaks do not carry ove
   series_fbg_...      a whole-session timeline of one FBG peak in 1000 bins (min/max/last)
 
 Also: ``load_avg_1min`` before and after (the machine is shared: others' load lowers the wall
-figures), ``write_s`` (None for a kept session measured again).
+figures), ``write_s`` (None for a kept session measured again). ``--repeat N`` replays the whole
+session N times, each in a fresh process, and reports the median (``replay_x_realtime``, its
+``_cpu``) with every run's figure (``replay_x_realtime_runs``): on a shared machine one run can
+be a third off.
 
-Prints one JSON line. Usage: python bench/replay.py [--minutes 60] [--keep FILE]
+Prints one JSON line. Usage: python bench/replay.py [--minutes 60] [--keep FILE] [--repeat N]
 """
 
 from __future__ import annotations
@@ -376,9 +379,12 @@ def main() -> None:
         type=Path,
         help="write the session here and keep it; measure it again if it exists",
     )
+    ap.add_argument("--repeat", type=int, default=1, help="whole-session replays (median)")
     ap.add_argument("--measure", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--fraction", type=float, default=1.0, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.repeat < 1:
+        ap.error("--repeat must be at least 1")
     if a.measure is not None:
         print(json.dumps(measure_replay(a.measure, a.fraction)))
         return
@@ -400,7 +406,10 @@ def main() -> None:
             counts = in_file  # a kept session, measured again
         assert in_file == counts, (in_file, counts)
         tenth = in_child(path, 0.1)
-        whole = in_child(path, 1.0)
+        runs = [in_child(path, 1.0) for _ in range(a.repeat)]
+        wall = [r["session_s"] / r["wall_s"] for r in runs]
+        whole = runs[sorted(range(len(runs)), key=wall.__getitem__)[len(runs) // 2]]  # median
+        cpu_x = statistics.median(r["session_s"] / r["cpu_s"] for r in runs)
         seeks = measure_seeks(path)
     print(
         json.dumps(
@@ -416,7 +425,8 @@ def main() -> None:
                     round(whole["rss_now_growth_mb"], 2),
                 ],
                 "rss_base_mb": round(whole["rss_base_mb"], 1),
-                "replay_x_realtime_cpu": round(whole["session_s"] / whole["cpu_s"], 1),
+                "replay_x_realtime_cpu": round(cpu_x, 1),
+                "replay_x_realtime_runs": [round(x, 1) for x in wall],
                 "replay_x_by_tenth": whole["x_by_tenth"],
                 "play_first_ms_median": seeks["play_first_ms_median"],
                 "open_s": seeks["open_s"],

@@ -5,7 +5,8 @@ classes (``hardware.samples``, ``backend.records``) from their dataclass fields 
 a generic builder (``typing.get_type_hints``) that knows JSON's losses (tuples and arrays came
 back as lists, enums as values, non-finite floats as null), and msgspec's typed JSON decoder
 driven by the same classes as the fast path (several times faster, so that replay keeps well
-ahead of real time); whatever the fast path refuses goes through the generic builder, which
+ahead of real time; a record with float64 arrays, an FBG scan, without a Python hook per array:
+``_lists_decoder``); whatever the fast path refuses goes through the generic builder, which
 either builds the record or says which field is wrong and why. Frames come back from their
 JPEG (``foxglove.CompressedImage``); a schema this does not know decodes to a plain dict.
 """
@@ -84,7 +85,10 @@ def _as_float(value: Any, where: str) -> float:
     if value is None:
         return math.nan  # to_plain writes a non-finite float as null
     if isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise _FieldError(where, "an integer too large for a float") from None
     raise _FieldError(where, f"expected a number, got {kind_of(value)}")
 
 
@@ -184,7 +188,7 @@ def _readonly_array(value: Any, dtype: np.dtype[Any], where: str) -> npt.NDArray
     _check_numbers(value, where)
     try:
         arr = np.array(value, dtype=dtype)
-    except (TypeError, ValueError) as exc:  # ragged nesting
+    except (TypeError, ValueError, OverflowError) as exc:  # ragged nesting, or beyond float
         raise _FieldError(where, str(exc)) from None
     arr.flags.writeable = False
     return arr
@@ -266,14 +270,23 @@ _HOOK_DTYPES: dict[Any, np.dtype[Any] | None] = {}  # array hint -> dtype, as me
 _PACKERS: dict[int, Callable[..., bytes]] = {}  # n -> packs n native doubles
 
 
-def _float_array(value: list[float]) -> npt.NDArray[np.float64]:
-    """A read-only float64 array of a list of floats: packed into bytes, which numpy wraps
-    read-only as they are (cheaper than ``np.array`` and then clearing its write flag)."""
-    n = len(value)
+def _packer(n: int) -> Callable[..., bytes]:
     pack = _PACKERS.get(n)
     if pack is None:
         pack = _PACKERS[n] = struct.Struct(f"={n}d").pack
-    return np.frombuffer(pack(*value), _F64)
+    return pack
+
+
+def _float_array(value: list[float]) -> npt.NDArray[np.float64]:
+    """A read-only float64 array of a list of floats: packed into bytes, which numpy wraps
+    read-only as they are (cheaper than ``np.array`` and then clearing its write flag)."""
+    if not value:
+        return _EMPTY  # numpy wraps no bytes as a writable array of its own
+    return np.frombuffer(_packer(len(value))(*value), _F64)
+
+
+_EMPTY: npt.NDArray[np.float64] = np.zeros(0)
+_EMPTY.flags.writeable = False
 
 
 def _msgspec_array_hook(kind: type, value: Any) -> Any:
@@ -298,6 +311,96 @@ def _msgspec_array_hook(kind: type, value: Any) -> Any:
         raise ValueError(str(exc)) from None
 
 
+def _float_arrays(value: list[list[float]]) -> tuple[npt.NDArray[np.float64], ...]:
+    """``_float_array`` of each list (an FBG scan's channels), without a call per channel."""
+    packers, frombuffer = _PACKERS, np.frombuffer
+    return tuple(
+        [frombuffer((packers.get(len(v)) or _packer(len(v)))(*v), _F64) if v else _EMPTY
+         for v in value]
+    )  # fmt: skip
+
+
+_Listed = tuple[Any, Callable[[Any], Any]]  # (the hint msgspec checks, what makes the field)
+
+
+def _as_lists(hint: Any) -> _Listed | None:
+    """For a float64 array field (``NDArray``, a tuple of them, either optional): the lists of
+    floats msgspec checks it as, item by item in C, and what makes the field of those lists;
+    None for any other field."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        inner = [a for a in args if a is not type(None)]
+        listed = _as_lists(inner[0]) if len(inner) == 1 and len(args) == 2 else None
+        if listed is None:
+            return None
+        as_lists, make = listed
+        return as_lists | None, lambda value: None if value is None else make(value)
+    if _array_dtype(hint) is _F64:
+        return list[float], _float_array
+    args = typing.get_args(hint)
+    if (
+        typing.get_origin(hint) is tuple
+        and len(args) == 2
+        and args[1] is Ellipsis
+        and _array_dtype(args[0]) is _F64
+    ):
+        return list[list[float]], _float_arrays
+    return None
+
+
+def _lists_decoder(cls: type, careful: Callable[[Any], Any]) -> Callable[[Any], Any] | None:
+    """msgspec's decoder for a record with float64 arrays (``FbgSample``) that calls no hook.
+
+    A hook per array (a Python call from C, a Python check of each item, a copy) was two
+    thirds of an FBG scan's decoding. Instead msgspec decodes the body into a private subclass
+    of ``cls`` that only says its arrays are lists of floats: msgspec checks each item in C
+    (a text, a boolean, a null is refused there) and builds the record in C as it builds any
+    dataclass. The subclass adds no slot, so its instance becomes a ``cls`` by a change of
+    ``__class__`` (a record like any other, as equal, as picklable), and each list is then
+    copied once into its read-only array. What msgspec refuses (a null for a NaN, say) goes
+    to ``careful``, the hook's way. None: ``cls`` has no such array, or a ``__post_init__``
+    (it would see lists), or a subclass of it would not share its layout."""
+    hints = typing.get_type_hints(cls)
+    listed = {f.name: _as_lists(hints[f.name]) for f in dataclasses.fields(cls)}
+    arrays = {name: item for name, item in listed.items() if item is not None}
+    if not arrays or hasattr(cls, "__post_init__"):
+        return None
+    namespace = {
+        "__annotations__": {name: item[0] for name, item in arrays.items()},
+        "__module__": __name__,
+        "__qualname__": f"{cls.__qualname__}AsLists",
+    }
+    params = getattr(cls, "__dataclass_params__", None)
+    try:
+        as_lists: type = dataclasses.dataclass(
+            frozen=bool(params and params.frozen), slots=True, kw_only=True
+        )(type(f"{cls.__name__}AsLists", (cls,), namespace))
+        decode_lists: Callable[[Any], Any] = msgspec.json.Decoder(
+            type=as_lists, dec_hook=_msgspec_array_hook
+        ).decode
+    except (TypeError, ValueError):
+        return None
+    if any(
+        getattr(as_lists, attr) != getattr(cls, attr)
+        for attr in ("__basicsize__", "__dictoffset__", "__weakrefoffset__")
+    ):
+        return None
+    put = object.__setattr__  # past a frozen record's __setattr__, as its __init__ goes
+    makes = tuple((name, item[1]) for name, item in arrays.items())
+
+    def decode(data: Any) -> Any:
+        try:
+            record = decode_lists(data)
+        except msgspec.ValidationError:  # a null, an integer too large...: the careful way
+            return careful(data)
+        put(record, "__class__", cls)
+        for name, make in makes:
+            put(record, name, make(getattr(record, name)))
+        return record
+
+    return decode
+
+
 _plain_json = msgspec.json.Decoder()
 
 # (body, sequence, log time ns, publish time ns) -> sample; raises _FieldError or ValueError
@@ -305,11 +408,15 @@ BodyDecoder = Callable[[Any, int, int, int], Any]
 
 
 def fast_decoder(cls: type) -> Callable[[Any], Any] | None:
-    """msgspec's typed JSON decoder for ``cls`` (None if a field type is beyond it)."""
+    """msgspec's typed JSON decoder for ``cls`` (None if a field type is beyond it); a record
+    with float64 arrays through ``_lists_decoder``."""
     try:
-        return msgspec.json.Decoder(type=cls, dec_hook=_msgspec_array_hook).decode
+        careful: Callable[[Any], Any] = msgspec.json.Decoder(
+            type=cls, dec_hook=_msgspec_array_hook
+        ).decode
     except TypeError:
         return None
+    return _lists_decoder(cls, careful) or careful
 
 
 def generic_decoder(cls: type) -> BodyDecoder:

@@ -15,9 +15,11 @@ after it), so the chunks' time ranges overlap by a few milliseconds. Nothing ass
 times: at open, from the summary's chunk indexes alone, the reader keeps the running maximum of
 the chunks' end times and the running minimum (from the end) of their start times; a time bound
 maps to the first or last chunk that can hold it by bisection, exactly. A chunk's topics are in
-its index too, so a chunk without the topics asked for is never read, and where they are a few
-of its topics, MCAP's message indexes point at their records. Memory stays one decompressed
-chunk (~256 KiB) plus the chunk indexes, whatever the session's length.
+its index too, so a chunk without the topics asked for is never read, and MCAP's message indexes
+(written after each chunk) say where each topic's records start: numpy reads all their heads at
+once, and the records between them (a chunk's schemas and channels) are walked to prove that
+the indexes left no message out. Memory stays one decompressed chunk (~256 KiB) plus the chunk
+indexes, whatever the session's length.
 
 Time bounds are resolved to ``TIME_TOLERANCE_NS``: log times are integer ns made from the bench
 clock in float arithmetic on the epoch scale (about 0.24 us resolution today), so a sample at
@@ -82,6 +84,11 @@ _RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
 # a message record's head: opcode, length, channel id, sequence, log time, publish time
 _MESSAGE_RECORD = struct.Struct("<BQHIQQ")
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+# the same head as numpy reads it from many records at once (packed: 31 bytes)
+_HEAD = np.dtype(
+    [("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+     ("log_time", "<u8"), ("publish_time", "<u8")]
+)  # fmt: skip
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 
@@ -210,10 +217,78 @@ class _Bins:
         self.last[filled] = v[::-1][last_at]
 
 
+def _within(log_ns: npt.NDArray[np.uint64], lo: int, hi: int) -> npt.NDArray[np.bool_] | None:
+    """``lo <= log ns < hi`` per message (None: all of them), compared as uint64 whatever the
+    bounds (an open end is -1 or 2**64, beyond the type)."""
+    top = 2**64 - 1
+    if lo <= 0 and hi > top:
+        return None
+    keep = np.ones(log_ns.size, np.bool_)
+    if lo > top:
+        keep[:] = False
+    elif lo > 0:
+        keep &= log_ns >= np.uint64(lo)
+    if hi <= top:
+        keep &= log_ns < np.uint64(max(hi, 0))
+    return None if keep.all() else keep
+
+
+def _bench_s(log_ns: npt.NDArray[np.uint64], offset_ns: int) -> list[float]:
+    """Log times on the bench clock, ``(log ns - offset ns) / 1e9`` each, exactly as Python
+    computes it for one: the integer difference (exact in int64 here), then one rounding to a
+    float and one division."""
+    if not log_ns.size or (int(log_ns.max()) < 2**62 and abs(offset_ns) < 2**62):
+        return ((log_ns.astype(np.int64) - offset_ns) / 1e9).tolist()
+    return [(t - offset_ns) / 1e9 for t in log_ns.tolist()]
+
+
 def _frozen(values: list[float]) -> npt.NDArray[np.float64]:
     arr = np.array(values, dtype=np.float64)
     arr.flags.writeable = False
     return arr
+
+
+@dataclass(frozen=True, slots=True)
+class _Messages:
+    """The messages of one chunk (of the channels asked for) in file order, column by column:
+    numpy reads their heads from the records at once, and the loops step through plain lists
+    of the columns, not a tuple per message. ``start``/``stop``: where each body lies in
+    ``records``, the chunk's decompressed records."""
+
+    records: bytes
+    start: npt.NDArray[np.int64]
+    stop: npt.NDArray[np.int64]
+    channel: npt.NDArray[np.uint16]
+    sequence: npt.NDArray[np.uint32]
+    log_ns: npt.NDArray[np.uint64]
+    publish_ns: npt.NDArray[np.uint64]
+
+    @staticmethod
+    def none(records: bytes) -> _Messages:
+        empty = np.zeros(0, np.int64)
+        return _Messages(
+            records, empty, empty, np.zeros(0, np.uint16), np.zeros(0, np.uint32),
+            np.zeros(0, np.uint64), np.zeros(0, np.uint64),
+        )  # fmt: skip
+
+    def take(self, keep: npt.NDArray[np.bool_]) -> _Messages:
+        return _Messages(
+            self.records, self.start[keep], self.stop[keep], self.channel[keep],
+            self.sequence[keep], self.log_ns[keep], self.publish_ns[keep],
+        )  # fmt: skip
+
+    def bodies(self) -> list[bytes]:
+        buf = self.records
+        return [buf[a:b] for a, b in zip(self.start.tolist(), self.stop.tolist(), strict=True)]
+
+    def rows(self) -> list[tuple[int, int, int, int, bytes]]:
+        """(channel, sequence, log ns, publish ns, body) per message."""
+        return list(
+            zip(
+                self.channel.tolist(), self.sequence.tolist(), self.log_ns.tolist(),
+                self.publish_ns.tolist(), self.bodies(), strict=True,
+            )
+        )  # fmt: skip
 
 
 class SessionReader:
@@ -443,7 +518,7 @@ class SessionReader:
             raise SessionReadError(f"{where}: cut short")
         (records_len,) = _U64.unpack_from(raw, pos)
         pos += 8
-        data = raw[pos : pos + records_len]
+        data = memoryview(raw)[pos : pos + records_len]  # no copy of the compressed bytes
         if len(data) != records_len:
             raise SessionReadError(f"{where}: cut short ({len(data)} of {records_len} bytes)")
         self.chunks_read += 1
@@ -455,16 +530,94 @@ class SessionReader:
         except (zstandard.ZstdError, RuntimeError) as exc:
             raise SessionReadError(f"{where}: {compression} data corrupt: {exc}") from None
         if compression == "":
-            return data
+            return bytes(data)
         raise SessionReadError(f"{where}: unknown compression {compression!r}")
 
-    def _messages_of(self, index: ChunkIndex) -> list[tuple[int, int, int, int, bytes]]:
-        """The messages of one chunk in file order: (channel, sequence, log ns, publish ns,
-        body). The records are parsed here (one ``struct`` call per message) rather than by
-        the mcap package, whose record objects cost several times more per message."""
+    def _chunk_messages(self, index: ChunkIndex, channels: set[int]) -> _Messages:
+        """The messages of ``channels`` in one chunk, in file order. The chunk's message indexes
+        (MCAP's, written after each chunk) say where every message starts, so numpy reads all
+        their heads at once (``_indexed``); a chunk without them, or whose indexes disagree with
+        its records, is walked record by record (``_walked``), which is the truth: a corrupt
+        chunk raises SessionReadError there."""
         buf = self._chunk_records(index)
-        out: list[tuple[int, int, int, int, bytes]] = []
-        append = out.append
+        found = self._indexed(index, buf) if index.message_index_offsets else None
+        if found is None:
+            found = self._walked(index, buf)
+        keep = np.isin(found.channel, np.fromiter(channels, np.uint16, len(channels)))
+        return found if keep.all() else found.take(keep)
+
+    def _indexed(self, index: ChunkIndex, buf: bytes) -> _Messages | None:
+        """Every message of a chunk found through its message indexes, each head checked (a
+        message record, inside the chunk, not overlapping the next) and the records between
+        them walked (a chunk's schemas and channels): they must fill the chunk exactly and hold
+        no message the indexes left out. The channel of a message is its record's, whichever
+        index listed it. None: the indexes and the records disagree."""
+        base = index.chunk_start_offset + index.chunk_length
+        raw = self._read_at(base, index.message_index_length)
+        offsets: list[npt.NDArray[np.uint64]] = []
+        for where in index.message_index_offsets.values():
+            rel = where - base
+            if rel < 0 or rel + _INDEX_HEAD.size > len(raw):
+                return None
+            op, _length, _cid, size = _INDEX_HEAD.unpack_from(raw, rel)
+            if op != _OP_MESSAGE_INDEX or size % 16 or rel + _INDEX_HEAD.size + size > len(raw):
+                return None
+            pairs = np.frombuffer(raw, "<u8", size // 8, rel + _INDEX_HEAD.size)
+            offsets.append(pairs[1::2])  # (log time, offset in the chunk's records)
+        end = len(buf)
+        at = np.sort(np.concatenate(offsets))
+        if not at.size:
+            none = _Messages.none(buf)
+            return none if self._only_other_records(buf, none.start, none.stop) else None
+        if int(at[-1]) > end - _HEAD.itemsize:
+            return None
+        pos = at.astype(np.int64)
+        # the records' heads at every byte (overlapping), of which numpy takes those at pos
+        heads = np.ndarray((end - _HEAD.itemsize + 1,), _HEAD, buf, 0, (1,))[pos]
+        length = heads["length"]
+        if np.any(
+            (heads["op"] != _OP_MESSAGE)
+            | (length < _MESSAGE_RECORD.size - _RECORD_HEAD.size)
+            | (length > end)
+        ):
+            return None
+        stop = pos + _RECORD_HEAD.size + length.astype(np.int64)
+        if np.any(stop > end) or np.any(stop[:-1] > pos[1:]):  # overlapping, or the same twice
+            return None
+        if not self._only_other_records(buf, pos, stop):
+            return None
+        return _Messages(
+            buf, pos + _MESSAGE_RECORD.size, stop, heads["channel"], heads["sequence"],
+            heads["log_time"], heads["publish_time"],
+        )  # fmt: skip
+
+    @staticmethod
+    def _only_other_records(
+        buf: bytes, pos: npt.NDArray[np.int64], stop: npt.NDArray[np.int64]
+    ) -> bool:
+        """Whether the records around the messages at ``pos`` (ending at ``stop``) fill the
+        rest of the chunk exactly and hold no message: the schemas and channels a chunk
+        carries where a channel first appears."""
+        ends = np.concatenate(([0], stop))  # where each gap starts
+        starts = np.concatenate((pos, [len(buf)]))  # and where it must end
+        for k in np.flatnonzero(ends != starts).tolist():
+            at, until = int(ends[k]), int(starts[k])
+            while at < until:
+                if at + _RECORD_HEAD.size > until:
+                    return False
+                op, length = _RECORD_HEAD.unpack_from(buf, at)
+                if op == _OP_MESSAGE:
+                    return False
+                at += _RECORD_HEAD.size + length
+            if at != until:
+                return False
+        return True
+
+    def _walked(self, index: ChunkIndex, buf: bytes) -> _Messages:
+        """Every message of a chunk, its records walked one by one (one ``struct`` call each,
+        rather than the mcap package's record objects, several times dearer)."""
+        columns: list[tuple[int, int, int, int, int, int]] = []
+        append = columns.append
         message_record = _MESSAGE_RECORD.unpack_from
         full = _MESSAGE_RECORD.size
         end = len(buf)
@@ -478,51 +631,20 @@ class SessionReader:
             if stop > end or (op == _OP_MESSAGE and stop < pos + full):
                 raise self._bad_record(index, pos, length, end)
             if op == _OP_MESSAGE:
-                append((cid, seq, log_ns, pub_ns, buf[pos + full : stop]))
+                append((pos + full, stop, cid, seq, log_ns, pub_ns))
             pos = stop
-        return out
+        table = np.array(columns, np.uint64).reshape(-1, 6)
+        return _Messages(
+            buf, table[:, 0].astype(np.int64), table[:, 1].astype(np.int64),
+            table[:, 2].astype(np.uint16), table[:, 3].astype(np.uint32), table[:, 4], table[:, 5],
+        )  # fmt: skip
 
     def _messages_in(
         self, index: ChunkIndex, channels: set[int]
     ) -> list[tuple[int, int, int, int, bytes]]:
-        """The messages of ``channels`` in one chunk, in file order. When they are a few of the
-        chunk's channels, the chunk's message indexes (MCAP's, written after each chunk) say
-        where they are, and only those records are parsed; otherwise the whole chunk is."""
-        present = index.message_index_offsets
-        if present and channels.issuperset(present):
-            return self._messages_of(index)
-        ours = [present[c] for c in channels if c in present]
-        if not present or 2 * len(ours) > len(present):
-            return [m for m in self._messages_of(index) if m[0] in channels]
-        base = index.chunk_start_offset + index.chunk_length
-        raw = self._read_at(base, index.message_index_length)
-        positions: list[npt.NDArray[np.uint64]] = []
-        for at in ours:
-            rel = at - base
-            if rel < 0 or rel + _INDEX_HEAD.size > len(raw):
-                raise self._bad_chunk(index, f"a message index at byte {at} outside its place")
-            op, _length, _cid, size = _INDEX_HEAD.unpack_from(raw, rel)
-            if op != _OP_MESSAGE_INDEX or rel + _INDEX_HEAD.size + size > len(raw) or size % 16:
-                raise self._bad_chunk(index, f"the message index at byte {at} is malformed")
-            pairs = np.frombuffer(raw, "<u8", size // 8, rel + _INDEX_HEAD.size)
-            positions.append(pairs[1::2])  # (log time, offset in the chunk's records)
-        buf = self._chunk_records(index)
-        end = len(buf)
-        full = _MESSAGE_RECORD.size
-        message_record = _MESSAGE_RECORD.unpack_from
-        out: list[tuple[int, int, int, int, bytes]] = []
-        for pos in np.sort(np.concatenate(positions)).tolist():
-            if pos + full > end:
-                raise self._bad_chunk(index, f"a message index points past the chunk ({pos})")
-            op, length, cid, seq, log_ns, pub_ns = message_record(buf, pos)
-            stop = pos + _RECORD_HEAD.size + length
-            if op != _OP_MESSAGE or cid not in channels or stop > end or stop < pos + full:
-                raise self._bad_chunk(index, f"a message index points at no message ({pos})")
-            out.append((cid, seq, log_ns, pub_ns, buf[pos + full : stop]))
-        return out
-
-    def _bad_chunk(self, index: ChunkIndex, why: str) -> SessionReadError:
-        return SessionReadError(f"{self.path}: chunk at byte {index.chunk_start_offset}: {why}")
+        """(channel, sequence, log ns, publish ns, body) of the messages of ``channels`` in one
+        chunk, in file order."""
+        return self._chunk_messages(index, channels).rows()
 
     def _short_record(self, index: ChunkIndex, buf: bytes, pos: int) -> tuple[int, int]:
         """The head of a record too short to be a message (the chunk's last)."""
@@ -579,9 +701,9 @@ class SessionReader:
             return
         first = bisect.bisect_left(self._max_end, lo)
         last = bisect.bisect_left(self._min_start, hi)  # chunks from here start at or after hi
-        channels = self._channels
-        offset_ns = self._offset_ns
+        route = {cid: (ch.topic, ch.fast, ch) for cid, ch in self._channels.items()}
         make = tuple.__new__
+        undecoded = _UNDECODED
         for k in range(first, last):
             index = self._chunks[k]
             if index.message_end_time < lo or index.message_start_time >= hi:
@@ -589,32 +711,42 @@ class SessionReader:
             if not self._may_hold(index, wanted):
                 continue
             try:
-                chunk = self._messages_in(index, wanted)
+                found = self._chunk_messages(index, wanted)
             except SessionReadError as exc:
                 if not skip_malformed:
                     raise
                 self.corrupt_chunks += 1
                 log.warning("%s: skipped a chunk: %s", self.path.name, exc)
                 continue
-            for cid, seq, log_ns, pub_ns, body in chunk:
-                if log_ns < lo or log_ns >= hi:
-                    continue
-                ch = channels[cid]
-                sample = _UNDECODED
-                if ch.fast is not None:
+            keep = _within(found.log_ns, lo, hi)
+            if keep is not None:
+                found = found.take(keep)
+            records = found.records
+            starts = found.start.tolist()
+            # the hot loop: a step per message, over plain lists (numpy's scalars cost more)
+            times = _bench_s(found.log_ns, self._offset_ns)
+            for cid, t_s, start, stop in zip(
+                found.channel.tolist(), times, starts, found.stop.tolist(), strict=True
+            ):
+                topic, fast, ch = route[cid]
+                body = records[start:stop]
+                sample = undecoded
+                if fast is not None:
                     try:  # noqa: SIM105 (suppress() costs a context manager per message)
-                        sample = ch.fast(body)  # the hot path: msgspec, in C
+                        sample = fast(body)  # msgspec, in C
                     except ValueError:
                         pass  # a null for a NaN, or malformed: the generic builder decides
-                if sample is _UNDECODED:  # no fast path, or it refused
+                if sample is undecoded:  # no fast path, or it refused
+                    at = bisect.bisect_left(starts, start)  # the starts increase
+                    seq, log_ns = int(found.sequence[at]), int(found.log_ns[at])
                     try:
-                        sample = ch.fallback(body, seq, log_ns, pub_ns)
+                        sample = ch.fallback(body, seq, log_ns, int(found.publish_ns[at]))
                     except ValueError as exc:
                         if not skip_malformed:
                             raise
-                        self._skipped(ch.topic, exc)
+                        self._skipped(topic, exc)
                         continue
-                yield make(SessionMessage, (ch.topic, (log_ns - offset_ns) / 1e9, sample))
+                yield make(SessionMessage, (topic, t_s, sample))
 
     def _skipped(self, topic: str, exc: ValueError) -> None:
         if topic not in self.malformed:
