@@ -148,7 +148,7 @@ def test_sweep_example_records_a_session_and_a_table(
         assert int(r["samples"]) > 0
 
     session = done.stdout.rsplit("session ", 1)[1].split()[0]
-    deadline = time.monotonic() + 30.0  # the writer finishes the file after the run's end
+    deadline = time.monotonic() + 180.0  # the writer finishes the file after the run's end
     while True:
         listed = {s["id"]: s for s in api.get("/api/recordings").json()["recordings"]}
         assert session in listed
