@@ -530,7 +530,7 @@ class RunEngine:
 
     def _finish(self, now: float, outcome: str, error: str | None) -> None:
         """The run ended of itself or by a stop: the bench is made safe, the run is over."""
-        if self.state is RunState.STOPPING or self.state in (RunState.RUNNING, RunState.PAUSING):
+        if self.state in (RunState.RUNNING, RunState.PAUSING, RunState.STOPPING):
             self._make_safe(now)
             self._fire(RunEvent.FINISHED)
         self._end(now, outcome, error)

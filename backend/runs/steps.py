@@ -46,7 +46,7 @@ from backend.plans.model import (
 )
 from backend.plans.validate import ConcreteStep
 from backend.records import ControlRecord
-from hardware.samples import FbgSample, MotorSample
+from hardware.samples import FbgSample
 
 if TYPE_CHECKING:
     from backend.runs.engine import RunContext
@@ -541,7 +541,3 @@ def runner_for(ctx: RunContext, c: ConcreteStep) -> StepRunner:
     if isinstance(step, CalibrateStep):
         return FbgBaseline(ctx, c) if step.what == "fbg_baseline" else Sysid(ctx, c)
     return RUNNERS[step.step](ctx, c)
-
-
-def motor_ok(m: MotorSample | None) -> bool:
-    return m is not None and m.fault is None
