@@ -39,9 +39,11 @@
  *     standin_set_status(port, bits)            extra status bits (OUT_OF_MOTIONBOX, SATURATED)
  *     standin_fail_next(function, code, times)  the next `times` calls of `function` return
  *                                               `code` (the raw 32-bit error word)
- *     standin_corrupt_next(port, kind)          the next record read for `port` carries
- *                                               garbage: 1 NaN x, 2 x of 10 m, 3 a quaternion
- *                                               of norm 3, 4 a NaN time stamp
+ *     standin_corrupt_next(port, kind)          the first record read for `port` after the
+ *                                               next commit carries garbage: 1 NaN x, 2 x of
+ *                                               10 m, 3 a quaternion of norm 3, 4 a NaN time
+ *                                               stamp (armed at the commit, so a re-read of
+ *                                               the current cycle stays clean)
  *     standin_short_next(bytes)                 the next read writes only `bytes` bytes
  *     standin_disconnect(), standin_reconnect() the USB link goes (every call fails with
  *                                               LOST_CONNECTION, the system forgets its
@@ -181,7 +183,7 @@ typedef struct {
     int format;
     double staged[7], pose[7]; /* x, y, z mm; w, x, y, z */
     USHORT staged_quality, quality;
-    int corrupt;
+    int corrupt, corrupt_staged; /* staged: armed for the next committed cycle */
 } Sensor;
 
 typedef struct {
@@ -600,6 +602,10 @@ EXPORT void standin_commit(double time_s) {
     for (int i = 0; i < MAX_SENSORS; i++) {
         memcpy(sensors[i].pose, sensors[i].staged, sizeof(sensors[i].pose));
         sensors[i].quality = sensors[i].staged_quality;
+        if (sensors[i].corrupt_staged) {
+            sensors[i].corrupt = sensors[i].corrupt_staged;
+            sensors[i].corrupt_staged = 0;
+        }
     }
     cycle_time_s = time_s;
     pthread_mutex_unlock(&lock);
@@ -644,7 +650,7 @@ EXPORT void standin_fail_next(const char *function, int32_t code, int times) {
 EXPORT void standin_corrupt_next(int port, int kind) {
     if (port < 0 || port >= MAX_SENSORS) return;
     pthread_mutex_lock(&lock);
-    sensors[port].corrupt = kind;
+    sensors[port].corrupt_staged = kind;
     pthread_mutex_unlock(&lock);
 }
 
