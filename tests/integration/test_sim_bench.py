@@ -115,7 +115,9 @@ def test_lost_feedback_faults_and_makes_safe(core: BenchCore) -> None:
     assert s.position == pytest.approx(held, abs=0.002)
 
 
-@pytest.mark.parametrize("fault", ["over_current", "following_error", "node_silent"])
+@pytest.mark.parametrize(
+    "fault", ["over_current", "following_error", "node_silent", "lost_heartbeat"]
+)
 def test_an_axis_fault_faults_the_controller_and_the_other_tendon_holds(
     core: BenchCore, fault: str
 ) -> None:
@@ -124,11 +126,26 @@ def test_an_axis_fault_faults_the_controller_and_the_other_tendon_holds(
     held = core.bus.latest("devices/motor_pos").position
     core.emulators["motor_neg"].inject(fault)  # type: ignore[attr-defined]
     # the drive's EMCY, or the silence of a node, is seen within one period (a silent node
-    # one period after its reply was due)
+    # one period after its reply was due); a drive that stops hearing the host's heartbeat
+    # faults when its consumer time runs out (3 x 50 ms), and the host knows one period later
+    if fault == "lost_heartbeat":
+        core.run_for(0.05)  # the last heartbeat was at most 50 ms before: 100 ms remain at least
+        assert core.controller.state.value == "running"  # the consumer time has not run out
+        firmware = core.emulators["motor_neg"].drive.firmware  # type: ignore[attr-defined]
+        for _ in range(200):
+            core.run_for(core.loop.period_s)
+            if firmware.state == "fault":
+                break
+        assert firmware.state == "fault"
     core.run_for(core.loop.period_s * (2 if fault == "node_silent" else 1))
     assert core.controller.state.value == "faulted"
     assert core.controller.fault is not None
-    code = {"over_current": "0x2310", "following_error": "0x8611", "node_silent": "0x8130"}
+    code = {
+        "over_current": "0x2310",
+        "following_error": "0x8611",
+        "node_silent": "0x8130",
+        "lost_heartbeat": "0x8130",
+    }
     assert core.controller.fault.message.startswith("motor_neg: ")
     assert f"({code[fault]})" in core.controller.fault.message
     core.run_for(0.5)

@@ -187,10 +187,14 @@ def test_cyclic_synchronous_torque_applies_the_current(rig: Rig) -> None:
 def test_profile_position_move(rig: Rig) -> None:
     rig.axis.enable(ControlMode.POSITION)
     start = rig.until(enabled, 0.05).position
+    t0 = rig.clock.now()
     rig.axis.move_to(start + 1.5)
     s = rig.until(lambda s: abs(s.position - (start + 1.5)) < 0.002 and abs(s.velocity) < 1e-3, 3)
     assert s.mode == "profile_position"
-    # the profile speed is respected: 1.5 mm at 2 mm/s takes at least 0.75 s
+    # the profile speed is respected: 1.5 mm at 2 mm/s takes at least 0.75 s (more with the
+    # ramps up and down)
+    assert rig.axis.params.profile_speed == 2.0
+    assert rig.clock.now() - t0 >= 0.75 - DT
 
 
 def test_homing_against_the_hard_stop(rig: Rig) -> None:
