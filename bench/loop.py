@@ -49,7 +49,12 @@ def without_devices(config: Path, drop: set[str]) -> Path:
     if "plant_file" in observer:
         observer["plant_file"] = str((config.parent / observer["plant_file"]).resolve())
     data["devices"] = [d for d in data["devices"] if d["name"] not in drop]
-    data["estimators"] = [e for e in data.get("estimators", []) if e["device"] not in drop]
+    # an estimator goes with its device, and a fused one with the tracker it fuses
+    kept = [e for e in data.get("estimators", []) if e.get("device") not in drop]
+    names = {e["name"] for e in kept}
+    data["estimators"] = [e for e in kept if e.get("tracker", e["name"]) in names]
+    if data["controller"].get("feedback") not in {e["name"] for e in data["estimators"]}:
+        raise SystemExit(f"dropping {sorted(drop)} removes the controller's feedback")
     for e in data["estimators"]:
         if "needle" in e:
             e["needle"] = str((config.parent / e["needle"]).resolve())
