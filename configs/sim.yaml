@@ -56,10 +56,16 @@ devices:
       # seed 000 section 4: the EM angle fluctuates about +/-2 deg; 0.7 deg per sensor and
       # axis gives a bend-angle standard deviation of 1.0 deg.
       angle_noise_deg: 0.7
+  # the real capture driver (cv2.VideoCapture) reading the emulated scanner's screen, both in
+  # processes of their own: rendering a frame on the loop's thread cost it 1-2 ms, 30 times a
+  # second, and most of its overruns
   - name: ultrasound
     kind: frame_source
-    backend: ultrasound-sim
-    params: {fps: 30, plane_z_mm: 118.0}
+    backend: ultrasound
+    params: {}
+    emulator:
+      backend: ultrasound-emulator
+      params: {fps: 30, bmode_fps: 30, plane_z_mm: 118.0}
   - name: fbg
     kind: fbg_interrogator
     # the real si155 driver, talking TCP to an emulated si155 on loopback

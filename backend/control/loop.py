@@ -77,9 +77,12 @@ class LoopTiming:
         def pct(a: np.ndarray) -> Percentiles:
             if n == 0:
                 return Percentiles(0.0, 0.0, 0.0)
+            # order statistics by partition (a quarter of np.percentile's cost, on the loop
+            # thread): the sample at rank q (n - 1), rounded down
             v = a[:n] * 1e3
-            p50, p99 = np.percentile(v, [50, 99])
-            return Percentiles(float(p50), float(p99), float(v.max()))
+            k50, k99 = (n - 1) // 2, (99 * (n - 1)) // 100
+            part = np.partition(v, (k50, k99))
+            return Percentiles(float(part[k50]), float(part[k99]), float(v.max()))
 
         periods = self._period[:n]
         mean_period = float(periods.mean()) if n else 0.0
@@ -108,6 +111,12 @@ class LoopRunner:
         self._tick = tick
         self.timing = LoopTiming(self.period_s)
         self._running = False
+        self.next_deadline_s = math.inf  # while a tick runs: when the next one is due
+
+    def time_left_s(self) -> float:
+        """For work inside a tick that may wait for the next one (telemetry): the time until
+        the next tick is due, on the loop's clock."""
+        return self.next_deadline_s - self.clock.now()
 
     def stop(self) -> None:
         self._running = False
@@ -140,6 +149,7 @@ class LoopRunner:
                 break
             clock.sleep_until(deadline)
             start = clock.now()
+            self.next_deadline_s = deadline + period
             self._tick(start)
             end = clock.now()
             timing.record(

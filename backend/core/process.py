@@ -35,6 +35,11 @@ OVERLAY_HZ = 5.0  # ultrasound overlay frames to the web side
 SWITCH_INTERVAL_S = 0.0005
 DRIVER_THREAD_PRIORITY_BELOW_LOOP = 5
 PARENT_CHECK_TICKS = 50
+# A telemetry snapshot costs 0.4-1 ms on the loop thread. When the tick has already used more
+# of its period than that leaves, the snapshot waits for the next tick rather than push this one
+# past its deadline; it waits at most a few ticks, so the web side never goes without.
+SNAPSHOT_BUDGET_S = 0.0009
+MAX_SNAPSHOT_WAIT_TICKS = 3
 
 
 class CoreServer:
@@ -58,6 +63,9 @@ class CoreServer:
         self._ticks = 0
         self.telemetry_seq = 0
         self.telemetry_dropped = 0
+        self.telemetry_deferred = 0  # snapshots moved to a later tick for the deadline's sake
+        self._snapshot_waited = 0
+        self._snapshot_due = False
         core.before_tick.append(self._poll_commands)
         core.after_tick.append(self._after_tick)
 
@@ -67,6 +75,10 @@ class CoreServer:
         self._ctx.term()
 
     def _poll_commands(self, now: float) -> None:
+        # asking the socket is a tenth of the cost of a receive that raises zmq.Again, and most
+        # ticks have no command
+        if not int(self._router.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+            return
         for _ in range(MAX_COMMANDS_PER_TICK):
             try:
                 frames = self._router.recv_multipart(zmq.NOBLOCK)
@@ -106,7 +118,11 @@ class CoreServer:
     def _snapshot(self, now: float) -> dict[str, Any]:
         snap = self.core.snapshot(now)
         snap["seq"] = self.telemetry_seq
-        snap["core"] = {"pid": os.getpid(), "telemetry_dropped": self.telemetry_dropped}
+        snap["core"] = {
+            "pid": os.getpid(),
+            "telemetry_dropped": self.telemetry_dropped,
+            "telemetry_deferred": self.telemetry_deferred,
+        }
         return snap
 
     def _send_overlays(self) -> None:
@@ -121,9 +137,23 @@ class CoreServer:
             with contextlib.suppress(zmq.Again):
                 self._pub.send_multipart([b"overlay", name.encode(), got[1]], zmq.NOBLOCK)
 
+    def _snapshot_may_run(self) -> bool:
+        if (
+            self._snapshot_waited < MAX_SNAPSHOT_WAIT_TICKS
+            and self.core.loop.time_left_s() < SNAPSHOT_BUDGET_S
+        ):
+            self._snapshot_waited += 1
+            self.telemetry_deferred += 1
+            return False
+        self._snapshot_waited = 0
+        return True
+
     def _after_tick(self, now: float) -> None:
         self._ticks += 1
         if self._ticks % self._every == 0:
+            self._snapshot_due = True
+        if self._snapshot_due and self._snapshot_may_run():
+            self._snapshot_due = False
             self.telemetry_seq += 1
             try:
                 self._pub.send_multipart([b"telemetry", encode(self._snapshot(now))], zmq.NOBLOCK)

@@ -30,6 +30,9 @@ log = logging.getLogger(__name__)
 MAX_BATCH = 20  # samples per hand-over: bounds the worker's latency and the message size
 RECORDS_PER_POLL = 3  # 1500 results/s at 500 Hz, more than the interrogator gives
 MESSAGES_PER_POLL = 2
+# The summary goes into every telemetry snapshot (60 Hz, on the loop thread): what does not change
+# with each estimate is recomputed at most this often
+SUMMARY_STATS_S = 0.5
 
 
 @dataclass
@@ -65,6 +68,8 @@ class FbgShapeEstimator:
         self.stats = ShapeStats()
         self.latest: ShapeEstimate | None = None
         self.latest_drawn: ShapeEstimate | None = None  # the newest one with points
+        self._drawn_lists: tuple[ShapeEstimate | None, Any, Any] = (None, None, None)
+        self._solve_pct: tuple[float, float | None, float | None] = (-math.inf, None, None)
         self.publish_angle = (
             False  # the bench turns it on when the controller closes the loop on it
         )
@@ -235,9 +240,14 @@ class FbgShapeEstimator:
 
     def summary(self, now: float) -> dict[str, Any]:
         s = self.stats
-        ms = sorted(s.solve_ms)
+        at, p50, p90 = self._solve_pct
+        if now - at >= SUMMARY_STATS_S or now < at:
+            ms = sorted(s.solve_ms)
+            p50 = ms[len(ms) // 2] if ms else None
+            p90 = ms[int(0.9 * (len(ms) - 1))] if ms else None
+            self._solve_pct = (now, p50, p90)
         est = self.latest
-        drawn = self.latest_drawn
+        points, markers = self._drawn_as_lists()
         return {
             "name": self.name,
             "model": self.cfg.model,
@@ -247,16 +257,12 @@ class FbgShapeEstimator:
             "skipped": s.skipped,
             "failed": s.failed,
             "last_error": s.last_error,
-            "solve_ms_p50": ms[len(ms) // 2] if ms else None,
-            "solve_ms_p90": ms[int(0.9 * (len(ms) - 1))] if ms else None,
+            "solve_ms_p50": p50,
+            "solve_ms_p90": p90,
             "age_s": None if est is None else now - est.host_time_s,
             "seq": None if est is None else est.source_seq,
-            "points_mm": None
-            if drawn is None or drawn.points_mm is None
-            else [list(p) for p in drawn.points_mm],
-            "markers_mm": None
-            if drawn is None or drawn.markers_mm is None
-            else [list(p) for p in drawn.markers_mm],
+            "points_mm": points,
+            "markers_mm": markers,
             "tip_mm": None if est is None else list(est.tip_mm),
             "tip_bend_deg": None
             if est is None or not math.isfinite(est.tip_bend_deg)
@@ -264,3 +270,22 @@ class FbgShapeEstimator:
             "kappa_c_per_mm": None if est is None else list(est.kappa_c_per_mm),
             "omega_init_per_mm": None if est is None else list(est.omega_init_per_mm),
         }
+
+    def _drawn_as_lists(self) -> tuple[list[list[float]] | None, list[list[float]] | None]:
+        """The drawn shape's points and markers as JSON-ready lists, converted once per shape
+        rather than once per snapshot."""
+        drawn, points, markers = self._drawn_lists
+        if drawn is not self.latest_drawn:
+            drawn = self.latest_drawn
+            points = (
+                None
+                if drawn is None or drawn.points_mm is None
+                else [list(p) for p in drawn.points_mm]
+            )
+            markers = (
+                None
+                if drawn is None or drawn.markers_mm is None
+                else [list(p) for p in drawn.markers_mm]
+            )
+            self._drawn_lists = (drawn, points, markers)
+        return points, markers

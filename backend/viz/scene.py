@@ -166,10 +166,12 @@ class VizServer:
                 log.exception("viz update failed")
             k += 1
             delay = next_t - time.monotonic()
-            if delay < 0:
-                next_t = time.monotonic()  # fell behind: skip rather than burst
-            elif self._stop.wait(delay):
+            if delay < -period:
+                next_t = time.monotonic()  # a whole period behind: skip rather than burst
+            elif delay > 0 and self._stop.wait(delay):
                 break
+            # late by less than a period: the next update goes at once, so that a busy web
+            # process costs the view its phase, not its rate
 
     def _update_fbg(self, snap: dict[str, Any]) -> None:
         shapes = [s for s in snap.get("shapes") or [] if s.get("points_mm")]

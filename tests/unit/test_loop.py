@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from backend.control.loop import LoopRunner, LoopTiming
@@ -52,6 +53,14 @@ def test_timing_percentiles_and_reset() -> None:
     assert s.jitter_ms.p50 == pytest.approx(0.0)
     t.reset()
     assert t.stats().ticks == 0
+
+
+def test_timing_percentiles_are_order_statistics_of_the_window() -> None:
+    t = LoopTiming(0.002, window=100)
+    for k in np.random.default_rng(3).permutation(100):
+        t.record(0.002, 0.0, (k + 1) * 1e-3)  # costs 1..100 ms in shuffled order
+    cost = t.stats().cost_ms
+    assert (cost.p50, cost.p99, cost.max) == pytest.approx((50.0, 99.0, 100.0))
 
 
 def test_wall_clock_loop_keeps_its_rate() -> None:
