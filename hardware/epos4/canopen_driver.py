@@ -63,6 +63,7 @@ from hardware.epos4.codes import (
     state_of,
 )
 from hardware.epos4.params import Epos4Params
+from hardware.epos4.vbus import CopyFreeVirtualBus
 from hardware.errors import DeviceFaultError, DeviceInitError, DeviceIOError, InterlockError
 from hardware.protocols import ControlMode
 from hardware.registry import DeviceContext
@@ -109,7 +110,10 @@ class CanLink:
         if interface != "virtual":
             kwargs["bitrate"] = bitrate
         try:
-            self.bus = can.Bus(**kwargs)
+            # a virtual channel (the simulated bench) without python-can's per-frame deepcopy
+            self.bus = (
+                CopyFreeVirtualBus(channel=channel) if interface == "virtual" else can.Bus(**kwargs)
+            )
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             hint = {
                 "socketcan": "is the interface up (ip link set can0 up type can bitrate 1000000)?",

@@ -18,17 +18,14 @@ drive stops hearing the host's heartbeat and faults when its consumer time runs 
 from __future__ import annotations
 
 import logging
-import queue
 import struct
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
 import can
 import canopen
-from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels_lock as virtual_channels_lock
 from canopen.sdo import SdoAbortedError
 
@@ -38,6 +35,7 @@ from hardware.epos4.firmware import Firmware, SdoAbort
 from hardware.epos4.od import N_PDO as PDO_SLOTS
 from hardware.epos4.od import split_mapping
 from hardware.epos4.params import Epos4EmulatorParams
+from hardware.epos4.vbus import CopyFreeVirtualBus
 from hardware.errors import DeviceInitError
 from hardware.registry import DeviceContext
 from hardware.world import Actuator
@@ -60,15 +58,15 @@ class _Pdo:
     layout: struct.Struct
 
 
-class _DeliveringBus(VirtualBus):
+class _DeliveringBus(CopyFreeVirtualBus):
     """A python-can virtual bus whose frames are handed to the emulator in the sender's thread
     instead of queued for a receive thread.
 
     In one process a receive thread of the emulator would compete with the control loop for the
     interpreter lock, and its replies would come late whenever it lost. Delivered this way, a
     drive answers a SYNC before the host's ``send`` returns, as fast as a real one on the wire,
-    and a run does not depend on thread scheduling. The host's side of the bus is an ordinary
-    virtual bus with its queue."""
+    and a run does not depend on thread scheduling. The host's side of the bus is a virtual bus
+    with its queue (``CopyFreeVirtualBus`` too)."""
 
     def __init__(self, channel: str, deliver: Callable[[can.Message], None]) -> None:
         super().__init__(channel=channel, receive_own_messages=False)
@@ -76,29 +74,6 @@ class _DeliveringBus(VirtualBus):
         with virtual_channels_lock:
             self.channel[self.channel.index(self.queue)] = inbox  # type: ignore[call-overload]
             self.queue = inbox  # type: ignore[assignment]
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """As ``VirtualBus.send``, building each receiver's copy directly rather than by
-        ``deepcopy`` (a third of the emulator's cost at 500 Hz)."""
-        self._check_if_open()
-        now = time.time()
-        for receiver in self.channel:
-            if receiver is self.queue:
-                continue
-            copy = can.Message(
-                timestamp=now,
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                dlc=msg.dlc,
-                data=bytes(msg.data),
-                channel=self.channel_id,
-                is_rx=True,
-            )
-            try:
-                receiver.put(copy, block=True, timeout=timeout)
-            except queue.Full:
-                raise can.CanOperationError("a receiver's queue is full") from None
 
 
 class _Inbox:
