@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from backend.config import MismatchConfig, TwinConfig, load_needle
+from backend.config import MismatchConfig, TwinConfig, load_bench, load_needle
 from backend.twin import Twin
+from backend.twin.fbg_needle import KNOT_S, FbgNeedleTruth
 from hardware.clock import SimClock
 from hardware.sim.params import ServoParams
 from hardware.sim.servo import ServoLaw
@@ -93,3 +95,33 @@ def test_rng_streams_are_reproducible_and_independent() -> None:
     b, _ = make_twin(seed=3)
     assert a.rng("em").normal() == b.rng("em").normal()
     assert a.rng("em").normal() != a.rng("fbg").normal()
+
+
+def test_fbg_needle_curvatures_are_the_knots_solved_ahead_and_interpolated() -> None:
+    """The FBG needle solves 0.2 s of 5 ms knots at a time and keeps them: whatever the
+    batches an emulator asks for, a time on a knot gets that knot's solution and a time
+    between two gets their linear interpolation, as if each were solved on its own."""
+    cfg = load_bench(ROOT / "configs/sim.yaml").file.twin
+    assert cfg is not None
+    fbg = cfg.fbg_needle
+    assert fbg is not None
+    truth = FbgNeedleTruth(fbg)
+    from_tip = np.array([10.0, 30.0, 65.0, 100.0, 130.0])  # the last is outside the tissue
+    from_base = fbg.insertion_depth_mm - from_tip[:4]
+
+    def knot(k: int) -> np.ndarray:
+        omega, grid = FbgNeedleTruth(fbg)._omega(np.array([k * KNOT_S]), from_base)
+        return omega[0, :2, grid.sensor_index]  # (sensors, 2)
+
+    rng = np.random.default_rng(7)
+    t0 = 0.0
+    for batch in range(60):  # irregular batches, with jumps beyond the kept block
+        t = t0 + np.sort(rng.random(int(rng.integers(1, 15)))) * 0.012
+        got = truth.curvatures_per_mm(from_tip, t)
+        assert np.all(got[:, 4] == 0.0)
+        for i, ti in enumerate(t):
+            k = int(np.floor(ti / KNOT_S))
+            f = ti / KNOT_S - k
+            want = (1 - f) * knot(k) + f * knot(k + 1)
+            assert got[i, :4] == pytest.approx(want, rel=1e-9, abs=1e-15)
+        t0 = t[-1] + (0.5 if batch % 20 == 19 else 0.0)
