@@ -22,6 +22,8 @@ from pydantic import (
     SecretStr,
     TypeAdapter,
     ValidationError,
+    ValidationInfo,
+    field_validator,
     model_validator,
 )
 
@@ -471,7 +473,9 @@ class UltrasoundAngleConfig(_Model):
         description="pixel (column, row) of the straight needle's centre in the image"
     )
     mm_per_px: float | None = Field(
-        None, gt=0, description="image scale; None: read from the scanner's depth scale"
+        None,
+        gt=0,
+        description="image scale; None: from calibration_image, else the scanner's depth scale",
     )
     depth_tick_mm: float = Field(
         5.0, gt=0, description="spacing of the depth scale's ticks on the scanner's screen"
@@ -479,7 +483,38 @@ class UltrasoundAngleConfig(_Model):
     column_sign: Literal[1, -1] = Field(
         1, description="+1 if image columns increase toward the bench's +x (positive bend)"
     )
+    calibration_image: str | None = Field(
+        None,
+        description="image scale from a wire phantom's image instead: a line of point targets "
+        "target_spacing_mm apart (a file relative to the bench file)",
+    )
+    target_spacing_mm: float | None = Field(
+        None, gt=0, description="spacing of the calibration image's targets"
+    )
     detector: UltrasoundDetectorConfig = Field(default_factory=UltrasoundDetectorConfig)
+
+    @field_validator("calibration_image")
+    @classmethod
+    def _image_path(cls, value: str | None, info: ValidationInfo) -> str | None:
+        """Relative to the bench file when loading one (``load_bench`` passes its directory
+        as ``bench_dir``), so the path stays right wherever the bench runs from."""
+        if value is None:
+            return None
+        base = (info.context or {}).get("bench_dir")
+        path = Path(value).expanduser()
+        if base is not None and not path.is_absolute():
+            path = Path(base) / path
+        if not path.is_file():
+            raise ValueError(f"calibration image {value!r} not found (looked for {path})")
+        return str(path.resolve()) if base is not None else value
+
+    @model_validator(mode="after")
+    def _one_scale(self) -> UltrasoundAngleConfig:
+        if (self.calibration_image is None) != (self.target_spacing_mm is None):
+            raise ValueError("calibration_image and target_spacing_mm go together: give both")
+        if self.calibration_image is not None and self.mm_per_px is not None:
+            raise ValueError("give mm_per_px or a calibration_image, not both")
+        return self
 
 
 class MriBendAngleConfig(_Model):
@@ -976,7 +1011,8 @@ def load_bench(path: str | Path, registry: Registry | None = None) -> Bench:
     data, index = _read_yaml(path)
     name = str(path)
     try:
-        bench = BenchFile.model_validate(data)
+        # files the bench names are relative to it (UltrasoundAngleConfig.calibration_image)
+        bench = BenchFile.model_validate(data, context={"bench_dir": path.parent})
     except ValidationError as exc:
         raise ConfigError(_issues_from(exc, name, index)) from None
 

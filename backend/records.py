@@ -17,6 +17,40 @@ class AngleEstimate(Sample):
     angle_deg: float
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TipEstimate(Sample):
+    """Where the tip is and which way it points, from one tracker frame (tracker frame, mm;
+    the MR scanner's for MR tracking coils, seed 003 Fig. 11). ``direction`` is a unit
+    vector; ``angle_deg`` the bend the same frame gave (its ``AngleEstimate``), so that the
+    pose and the angle read together in a session. Published on ``estimates/<source>/tip``."""
+
+    source: str
+    tip_mm: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    angle_deg: float
+    out_of_plane_deg: float = 0.0  # the direction's angle out of the bending plane
+    distal_mm: tuple[float, float, float] | None = None  # the markers it was extrapolated from
+    proximal_mm: tuple[float, float, float] | None = None
+    spacing_mm: float | None = None  # between them
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlaneTipEstimate(Sample):
+    """The needle's centre in a transverse ultrasound image, one frame (seed 000, section 2.2:
+    the tip in the y-z image plane): offsets (mm) from where the straight needle crosses,
+    ``lateral_mm`` toward the bench's +x, ``depth_mm`` down (out of the bending plane), the
+    pixel it was found at (x right, y down) and the detector's confidence; ``angle_deg`` the
+    bend the same frame gave. Published on ``estimates/<source>/tip``."""
+
+    source: str
+    lateral_mm: float
+    depth_mm: float
+    x_px: float
+    y_px: float
+    confidence: float
+    angle_deg: float
+
+
 @dataclass(frozen=True, slots=True)
 class Fault:
     """Why the controller left normal operation."""

@@ -11,12 +11,20 @@ from backend.api.deps import RuntimeDep, latest_snapshot
 router = APIRouter(tags=["estimators"])
 
 
+# what a row says of the tip beside the angle; None where the estimator gives no tip
+TIP_FIELDS = ("tip_mm", "direction", "plane_mm", "tip_age_s")
+
+
 @router.get("/api/estimators")
 async def estimators(runtime: RuntimeDep) -> dict[str, Any]:
     """Every bend-angle estimator with its latest estimate (angle, age, quality, rejections),
-    and which one closes the loop."""
+    and which one closes the loop. Beside the angle, the tip it came from: ``tip_mm`` and the
+    unit ``direction`` of a tracker that gives a pose (MR tracking coils: scanner frame, mm,
+    seed 003 Fig. 11), ``plane_mm`` (lateral, depth) of ultrasound's needle centre in its image
+    plane, and ``tip_age_s``; each None where the estimator has none (EM, fused)."""
     snap = latest_snapshot(runtime)
-    return {"feedback": snap["controller"]["feedback"], "estimators": snap.get("angles") or []}
+    rows = [{**dict.fromkeys(TIP_FIELDS), **row} for row in snap.get("angles") or []]
+    return {"feedback": snap["controller"]["feedback"], "estimators": rows}
 
 
 @router.get(

@@ -2,8 +2,10 @@
 
 Each FILE is a still image (PNG, JPEG, TIFF, ...) or a video OpenCV can read. Stills are each
 detected on their own; a video's frames are tracked in order, gated by the previous tip, as the
-bench does live. Pixels become millimetres through ``--mm-per-px`` or, without it, through the
-scanner's depth scale found on the screen (per file). Coordinates: x to the right, y down, the
+bench does live. Pixels become millimetres through ``--mm-per-px``, or through a wire phantom's
+image (``--calibration-image`` with ``--target-spacing-mm``: a line of point targets that far
+apart, measured once for all files), or else through the scanner's depth scale found on the
+screen (per file). Coordinates: x to the right, y down, the
 centre of the needle's cross-section; (0, 0) is the centre of the top-left pixel, and ``x_mm``,
 ``y_mm`` are the same coordinates scaled (``depth_mm`` adds the depth below the probe face when
 the depth scale shows where that is).
@@ -29,6 +31,7 @@ from backend.estimation.us_tip import (
     TipDetector,
     as_grey,
     depth_scale,
+    scale_from_calibration_image,
 )
 
 app = typer.Typer(no_args_is_help=True, help="Ultrasound tip tracking (seed 000, section 2.2).")
@@ -90,7 +93,7 @@ def _row(
 
 
 def _detect_file(
-    path: Path, mm_per_px: float | None, cfg: UltrasoundDetectorConfig
+    path: Path, mm_per_px: float | None, cfg: UltrasoundDetectorConfig, scale_from: str
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     detector: TipDetector | None = None
@@ -103,7 +106,7 @@ def _detect_file(
                 if scale is None:
                     raise ValueError(
                         f"{path}: no depth scale found on the screen to calibrate from; "
-                        "give --mm-per-px"
+                        "give --mm-per-px or --calibration-image"
                     )
                 scale_mm = scale.mm_per_px
             elif scale is None:
@@ -124,7 +127,7 @@ def _detect_file(
     calib = {
         "file": str(path),
         "mm_per_px": round(scale_mm, 6),
-        "from": "option" if mm_per_px is not None else "depth scale",
+        "from": scale_from if mm_per_px is not None else "depth scale",
         "frames": len(rows),
     }
     return rows, calib
@@ -141,6 +144,19 @@ def detect(
         tuple[int, int, int, int] | None,
         typer.Option("--roi", help="x y width height searched; default: the B-mode image"),
     ] = None,
+    calibration_image: Annotated[
+        Path | None,
+        typer.Option(
+            "--calibration-image",
+            help="image scale from a wire phantom's image: a line of point targets",
+        ),
+    ] = None,
+    target_spacing_mm: Annotated[
+        float | None,
+        typer.Option(
+            "--target-spacing-mm", min=1e-6, help="spacing of the calibration image's targets"
+        ),
+    ] = None,
     needle_radius_mm: Annotated[
         float, typer.Option("--needle-radius-mm", min=0.05, help="outer radius of the needle")
     ] = 1.0,
@@ -149,13 +165,16 @@ def detect(
     """Find the needle's cross-section in each frame: pixel and mm position and confidence,
     or found: false where there is no needle (never a guess)."""
     cfg = UltrasoundDetectorConfig(roi_px=roi, needle_radius_mm=needle_radius_mm)
+    scale_mm, scale_from = _given_scale(mm_per_px, calibration_image, target_spacing_mm)
     frames: list[dict[str, Any]] = []
     calibration: list[dict[str, Any]] = []
     for path in files:
         try:
-            rows, calib = _detect_file(path, mm_per_px, cfg)
+            rows, calib = _detect_file(path, scale_mm, cfg, scale_from)
         except ValueError as exc:
             raise fail(str(exc)) from None
+        if calibration_image is not None:
+            calib["calibration_image"] = str(calibration_image)
         frames.extend(rows)
         calibration.append(calib)
     result: dict[str, Any] = {"frames": frames, "calibration": calibration}
@@ -167,6 +186,25 @@ def detect(
         {"frames": [_short(f) for f in frames], "found": f"{found} of {len(frames)}"},
         False,
     )
+
+
+def _given_scale(
+    mm_per_px: float | None, image: Path | None, spacing_mm: float | None
+) -> tuple[float | None, str]:
+    """The scale the options give, and where it came from; None: each file's depth scale.
+    Exits with status 2 on options that do not go together or an image without a scale."""
+    if image is None:
+        if spacing_mm is not None:
+            raise fail("--target-spacing-mm needs --calibration-image")
+        return mm_per_px, "option"
+    if mm_per_px is not None:
+        raise fail("give --mm-per-px or --calibration-image, not both")
+    if spacing_mm is None:
+        raise fail(f"--calibration-image {image} needs --target-spacing-mm (the targets' spacing)")
+    try:
+        return scale_from_calibration_image(image, spacing_mm), "calibration image"
+    except ValueError as exc:
+        raise fail(str(exc)) from None
 
 
 def _short(row: dict[str, Any]) -> dict[str, Any]:

@@ -60,7 +60,9 @@ from backend.records import (
     ControlRecord,
     Fault,
     OperatorEvent,
+    PlaneTipEstimate,
     ShapeEstimate,
+    TipEstimate,
 )
 from backend.twin import Twin
 from backend.twin.relay import TwinRelay
@@ -489,9 +491,14 @@ class BenchCore:
                 for rec in est.update(s):
                     self._publish_estimate(rec)
 
-    def _publish_estimate(self, rec: AngleEstimate | ShapeEstimate) -> None:
+    def _publish_estimate(
+        self, rec: AngleEstimate | ShapeEstimate | TipEstimate | PlaneTipEstimate
+    ) -> None:
         if isinstance(rec, ShapeEstimate):
             self.bus.publish(f"shapes/{rec.source}", rec)
+        elif isinstance(rec, TipEstimate | PlaneTipEstimate):
+            # beside the angle, never on its topic: the controller and the fusion read that one
+            self.bus.publish(f"estimates/{rec.source}/tip", rec)
         else:
             self.bus.publish(f"estimates/{rec.source}", rec)
 
@@ -1120,11 +1127,26 @@ class BenchCore:
                 "age_s": None if rec is None else _f(now - rec.host_time_s),
                 "quality": None if rec is None else rec.quality.value,
                 "rejected": getattr(est, "rejected", None),
+                **_tip_fields(self.bus.latest(f"estimates/{name}/tip"), now),
             }
             if isinstance(est, FusedBendAngle):
                 row["fusion"] = est.summary()
             rows.append(row)
         return rows
+
+
+def _tip_fields(tip: TipEstimate | PlaneTipEstimate | None, now: float) -> dict[str, Any]:
+    """The tip beside an estimator's angle: a tracker's pose (``tip_mm``, unit ``direction``,
+    tracker frame), or ultrasound's needle centre in its image plane (``plane_mm``: lateral,
+    depth); None where the estimator gives none."""
+    pose = tip if isinstance(tip, TipEstimate) else None
+    plane = tip if isinstance(tip, PlaneTipEstimate) else None
+    return {
+        "tip_mm": None if pose is None else [_f(v) for v in pose.tip_mm],
+        "direction": None if pose is None else [_f(v) for v in pose.direction],
+        "plane_mm": None if plane is None else [_f(plane.lateral_mm), _f(plane.depth_mm)],
+        "tip_age_s": None if tip is None else _f(now - tip.host_time_s),
+    }
 
 
 def _f(x: float | None) -> float | None:

@@ -20,6 +20,10 @@ Noise (seed 003, section IV-C: 0.6 x 0.6 x 0.6 mm per coil): with ``sigma`` per 
 coil spacing ``L``, the extrapolated tip errs by ``sigma`` along the line and by
 ``sigma sqrt((1 + d/L)^2 + (d/L)^2)`` across it, and the bend by about ``sigma sqrt(2) / L`` rad
 (``tip_error_std_mm``, ``bend_error_std_deg``).
+
+Each usable frame gives two records: the bend as an ``AngleEstimate`` (what the controller
+closes on) and the tip pose as a ``TipEstimate`` (tip, direction, the coils it came from), which
+the bench publishes on ``estimates/<name>/tip`` for the console, the view and the session.
 """
 
 from __future__ import annotations
@@ -32,8 +36,8 @@ import numpy as np
 import numpy.typing as npt
 
 from backend.config import MriBendAngleConfig
-from backend.records import AngleEstimate
-from hardware.samples import PoseSample, Quality, Sample, ToolPose
+from backend.records import AngleEstimate, TipEstimate
+from hardware.samples import PoseSample, Quality, ToolPose
 
 Vec = npt.NDArray[np.float64]
 
@@ -110,20 +114,6 @@ def bend_error_std_deg(noise_mm: float, spacing_mm: float) -> float:
     return math.degrees(noise_mm * math.sqrt(2.0) / spacing_mm)
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class TipEstimate(Sample):
-    """The extrapolated tip of one coil frame, for the console (scanner frame, mm)."""
-
-    source: str
-    tip_mm: tuple[float, float, float]
-    direction: tuple[float, float, float]
-    distal_mm: tuple[float, float, float]
-    proximal_mm: tuple[float, float, float]
-    spacing_mm: float
-    angle_deg: float
-    out_of_plane_deg: float
-
-
 class MriBendAngle:
     """Bend angle (and the tip) from the two coils of each MR-tracking frame."""
 
@@ -144,23 +134,24 @@ class MriBendAngle:
     def close(self) -> None:
         """Nothing to release."""
 
-    def poll(self) -> list[AngleEstimate]:
+    def poll(self) -> list[AngleEstimate | TipEstimate]:
         return []
 
-    def update(self, sample: PoseSample) -> list[AngleEstimate]:
+    def update(self, sample: PoseSample) -> list[AngleEstimate | TipEstimate]:
+        """The frame's bend (the controller's feedback) and the tip pose it came from (the
+        bench publishes it on ``estimates/<name>/tip``); nothing for an unusable frame."""
         tip = self.tip(sample)
         if tip is None:
             return []
-        return [
-            AngleEstimate(
-                seq=tip.seq,
-                host_time_s=tip.host_time_s,
-                device_time_s=tip.device_time_s,
-                quality=tip.quality,
-                source=self.name,
-                angle_deg=tip.angle_deg,
-            )
-        ]
+        angle = AngleEstimate(
+            seq=tip.seq,
+            host_time_s=tip.host_time_s,
+            device_time_s=tip.device_time_s,
+            quality=tip.quality,
+            source=self.name,
+            angle_deg=tip.angle_deg,
+        )
+        return [angle, tip]
 
     def tip(self, sample: PoseSample) -> TipEstimate | None:
         """The tip and bend of one frame, or ``None`` (counted in ``rejected``) when the frame

@@ -19,6 +19,13 @@ of more than the needle's radius flags the estimate DEGRADED (the probe or the n
 moved) instead of entering the angle. So does a detection less confident than
 the detector's ``degraded_below``; one below its ``min_confidence`` gives no estimate.
 
+Each frame the bend comes from gives two records: the ``AngleEstimate`` and the needle's
+centre in the image plane as a ``PlaneTipEstimate`` (lateral and depth offsets, pixel,
+confidence), which the bench publishes on ``estimates/<name>/tip``. The image scale is the
+configured ``mm_per_px``, or one measured once on a wire phantom's ``calibration_image``
+(``scale_from_calibration_image``), or else the scanner's depth scale read off the first frame
+that shows it.
+
 Detection runs on the caller's thread by default; after ``start()`` it runs on a worker thread
 (OpenCV releases the interpreter lock), ``update`` only hands the newest frame over (an older
 frame still waiting is skipped and counted) and ``poll`` returns the estimates made since.
@@ -49,9 +56,10 @@ from backend.estimation.us_tip import (
     as_grey,
     depth_scale,
     overlay,
+    scale_from_calibration_image,
 )
 from backend.models.notched_needle import NotchedNeedle
-from backend.records import AngleEstimate
+from backend.records import AngleEstimate, PlaneTipEstimate
 from hardware.samples import FrameSample, Quality
 from hardware.ultrasound.render import plane_section
 
@@ -192,8 +200,18 @@ class UltrasoundBendAngle:
         self.stats = UltrasoundStats()
         self.scale: DepthScale | None = None
         self.mm_per_px: float | None = cfg.mm_per_px
+        self.scale_from = "option" if cfg.mm_per_px is not None else "depth scale"
+        if cfg.calibration_image is not None and cfg.target_spacing_mm is not None:
+            try:
+                self.mm_per_px = scale_from_calibration_image(
+                    cfg.calibration_image, cfg.target_spacing_mm
+                )
+            except ValueError as exc:
+                raise ValueError(f"estimator {cfg.name!r}: {exc}") from None
+            self.scale_from = "calibration image"
+            log.info("%s: %.4f mm/px from %s", self.name, self.mm_per_px, cfg.calibration_image)
         self.detector: TipDetector | None = (
-            TipDetector(cfg.detector, cfg.mm_per_px) if cfg.mm_per_px is not None else None
+            TipDetector(cfg.detector, self.mm_per_px) if self.mm_per_px is not None else None
         )
         self.latest: UltrasoundTip | None = None
         self._latest_image: npt.NDArray[np.uint8] | None = None
@@ -201,7 +219,7 @@ class UltrasoundBendAngle:
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._pending: FrameSample | None = None
-        self._results: deque[AngleEstimate] = deque(maxlen=64)
+        self._results: deque[AngleEstimate | PlaneTipEstimate] = deque(maxlen=64)
         self._thread: threading.Thread | None = None
         self._stopping = False
         self._jpeg: tuple[int, bytes] | None = None  # the newest overlay, encoded
@@ -228,16 +246,15 @@ class UltrasoundBendAngle:
         thread.join(timeout=5.0)
         self._thread = None
 
-    def poll(self) -> list[AngleEstimate]:
+    def poll(self) -> list[AngleEstimate | PlaneTipEstimate]:
         with self._lock:
             out = list(self._results)
             self._results.clear()
         return out
 
-    def update(self, sample: FrameSample) -> list[AngleEstimate]:
+    def update(self, sample: FrameSample) -> list[AngleEstimate | PlaneTipEstimate]:
         if self._thread is None:
-            est = self._process(sample)
-            return [] if est is None else [est]
+            return self._process(sample)
         with self._wake:
             if self._pending is not None:
                 self.stats.skipped += 1
@@ -297,6 +314,7 @@ class UltrasoundBendAngle:
             "name": self.name,
             "device": self.cfg.device,
             "mm_per_px": self.mm_per_px,
+            "scale_from": self.scale_from,
             "depth_scale": None
             if self.scale is None
             else {
@@ -332,15 +350,15 @@ class UltrasoundBendAngle:
                 sample, self._pending = self._pending, None
             assert sample is not None
             try:
-                est = self._process(sample)
+                out = self._process(sample)
             except Exception as exc:  # a bug must not silently end the feedback
                 log.exception("%s: frame %d failed", self.name, sample.seq)
                 self.stats.errors += 1
                 self.stats.last_error = repr(exc)
                 continue
-            if est is not None:
+            if out:
                 with self._lock:
-                    self._results.append(est)
+                    self._results.extend(out)
             now = time.monotonic()
             if now - self._jpeg_at >= 1.0 / OVERLAY_JPEG_HZ:
                 self._jpeg_at = now
@@ -363,8 +381,9 @@ class UltrasoundBendAngle:
         )
         return self.detector
 
-    def _process(self, sample: FrameSample) -> AngleEstimate | None:
-        """Detect, convert, count; the estimate, or None with the reason counted."""
+    def _process(self, sample: FrameSample) -> list[AngleEstimate | PlaneTipEstimate]:
+        """Detect, convert, count; the estimate and the tip in the plane, or nothing with the
+        reason counted."""
         st = self.stats
         st.frames += 1
         try:
@@ -372,37 +391,37 @@ class UltrasoundBendAngle:
         except FrameError as exc:
             st.bad_frames += 1
             st.last_error = f"frame {sample.seq}: {exc}"
-            return None
+            return []
         detector = self._calibrated(grey)
         if detector is None:
             st.uncalibrated += 1
             st.last_error = "no mm_per_px given and no depth scale found in the frame"
-            return None
+            return []
         t0 = time.perf_counter()
         try:
             det = detector.detect(grey)
         except FrameError as exc:
             st.bad_frames += 1
             st.last_error = f"frame {sample.seq}: {exc}"
-            return None
+            return []
         detect_ms = (time.perf_counter() - t0) * 1e3
-        tip, est = self._angle(sample, det)
+        tip, records = self._angle(sample, det)
         with self._lock:
             st.detect_ms.append(detect_ms)
             self._latest_image = grey
             self.latest = tip
-        return est
+        return records
 
     def _angle(
         self, sample: FrameSample, det: TipDetection
-    ) -> tuple[UltrasoundTip, AngleEstimate | None]:
+    ) -> tuple[UltrasoundTip, list[AngleEstimate | PlaneTipEstimate]]:
         st = self.stats
         if det.outcome is Outcome.NOT_FOUND:
             st.not_found += 1
-            return UltrasoundTip(sample.seq, det), None
+            return UltrasoundTip(sample.seq, det), []
         if not det.found or det.x_px is None or det.y_px is None:
             st.rejected += 1
-            return UltrasoundTip(sample.seq, det), None
+            return UltrasoundTip(sample.seq, det), []
         assert self.mm_per_px is not None
         col0, row0 = self.cfg.straight_px
         lateral = self.cfg.column_sign * (det.x_px - col0) * self.mm_per_px
@@ -411,14 +430,14 @@ class UltrasoundBendAngle:
         if theta is None:
             st.rejected += 1
             st.unreachable += 1
-            return UltrasoundTip(sample.seq, det, lateral, depth), None
+            return UltrasoundTip(sample.seq, det, lateral, depth), []
         st.found += 1
         confident = det.confidence >= self.cfg.detector.degraded_below
         in_plane = abs(depth) <= self.cfg.detector.needle_radius_mm
         quality = Quality.OK if confident and in_plane else Quality.DEGRADED
         angle_deg = math.degrees(theta)
         tip = UltrasoundTip(sample.seq, det, lateral, depth, angle_deg, quality)
-        return tip, AngleEstimate(
+        est = AngleEstimate(
             seq=sample.seq,
             host_time_s=sample.host_time_s,
             device_time_s=sample.device_time_s,
@@ -426,3 +445,17 @@ class UltrasoundBendAngle:
             source=self.name,
             angle_deg=angle_deg,
         )
+        plane = PlaneTipEstimate(
+            seq=est.seq,
+            host_time_s=est.host_time_s,
+            device_time_s=est.device_time_s,
+            quality=quality,
+            source=self.name,
+            angle_deg=angle_deg,
+            lateral_mm=lateral,
+            depth_mm=depth,
+            x_px=det.x_px,
+            y_px=det.y_px,
+            confidence=det.confidence,
+        )
+        return tip, [est, plane]

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -302,6 +303,26 @@ def scale_from_targets(
     if fit is None or fit[2] < min_targets:
         raise ValueError("the calibration targets are not evenly spaced")
     return spacing_mm / fit[0]
+
+
+def scale_from_calibration_image(
+    path: str | Path, spacing_mm: float, min_targets: int = 4
+) -> float:
+    """``scale_from_targets`` on an image file (a bench file's ``calibration_image``, the
+    CLI's ``--calibration-image``); ``ValueError`` naming the file and why it gives no scale
+    (absent, not an image, too few targets, not on a line, not evenly spaced)."""
+    where = Path(path)
+    if not math.isfinite(spacing_mm) or spacing_mm <= 0:
+        raise ValueError(f"calibration image {where}: target spacing {spacing_mm} mm must be > 0")
+    if not where.is_file():
+        raise ValueError(f"calibration image {where}: no such file")
+    image = cv2.imread(str(where), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise ValueError(f"calibration image {where}: not an image OpenCV can decode")
+    try:
+        return scale_from_targets(np.asarray(image, np.uint8), spacing_mm, min_targets)
+    except ValueError as exc:  # FrameError too: a frame too small to hold targets
+        raise ValueError(f"calibration image {where}: {exc}") from None
 
 
 # -- the detector ------------------------------------------------------------------------------

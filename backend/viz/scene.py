@@ -1,5 +1,6 @@
 """The viser view: the needle as a tube, its tip trail, drive and tendon state, and a uPlot of
-reference, measured and (on a simulated bench) true bend over the last 20 s.
+reference, measured and (on a simulated bench) true bend over the last 20 s; with MR tracking,
+the tip the coils give (seed 003, Fig. 11) as a marker and its direction as a short line.
 
 Runs in the web process on its own thread at 30 Hz (paced on monotonic deadlines), reading the
 telemetry mirror. Bench frame to view: the needle's shaft (+z) runs along the view's +x and a
@@ -15,6 +16,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import viser
 import viser.transforms as vtf
 from viser import uplot
@@ -29,6 +31,9 @@ FBG_NEEDLE_RADIUS_MM = 0.635  # 18G
 TUBE_SIDES = 12
 PLOT_WINDOW_S = 20.0
 PLOT_POINTS = 400  # 20 Hz over the window: enough for the eye, a sixth of the telemetry rate
+MRI_TIP_RADIUS_MM = 0.8
+MRI_DIRECTION_MM = 10.0  # the direction line's length ahead of the tip
+MRI_TIP_COLOR = (220, 40, 200)
 # columns: images of bench x, y, z in the view
 BENCH_TO_VIEW = vtf.SO3.from_matrix(np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]))
 
@@ -117,6 +122,24 @@ class VizServer:
             visible=False,
         )
         self._fbg_points = 0
+        # drawn where the scanner frame puts it: on the simulated bench the emulated scanner's
+        # frame is the needle's; a real scanner's needs a registration the bench does not have
+        self._mri_tip = server.scene.add_icosphere(
+            "/bench/mri_tip",
+            radius=MRI_TIP_RADIUS_MM * MM,
+            color=MRI_TIP_COLOR,
+            subdivisions=2,
+            visible=False,
+        )
+        self._mri_direction = server.scene.add_line_segments(
+            "/bench/mri_tip_direction",
+            np.zeros((1, 2, 3), np.float32),
+            MRI_TIP_COLOR,
+            thickness=2.0,
+            thickness_units="screen",
+            visible=False,
+        )
+        self._mri_seen: tuple[Any, ...] | None = None
         with server.gui.add_folder("Bend angle"):
             self._plot = server.gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1)),
@@ -192,6 +215,22 @@ class VizServer:
             self._fbg_truth.points = (np.asarray(truth) * MM).astype(np.float32)
             self._fbg_truth.visible = True
 
+    def _update_mri_tip(self, snap: dict[str, Any]) -> None:
+        """The first MR-tracked estimator's tip and direction, hidden until there is one."""
+        got = mri_tip_marker(snap)
+        if got is None:
+            self._mri_tip.visible = self._mri_direction.visible = False
+            self._mri_seen = None
+            return
+        tip, segment = got
+        key = tuple(segment.ravel().tolist())
+        if key == self._mri_seen:
+            return
+        self._mri_seen = key
+        self._mri_tip.position = tip
+        self._mri_direction.points = segment
+        self._mri_tip.visible = self._mri_direction.visible = True
+
     def _update_ultrasound(self) -> None:
         """The first ultrasound estimator's newest annotated frame, in its own GUI folder."""
         names = self.mirror.overlay_names()
@@ -225,6 +264,7 @@ class VizServer:
             if trail:
                 self._trail.points = (np.asarray(trail, dtype=np.float32) * MM).astype(np.float32)
         self._update_fbg(snap)
+        self._update_mri_tip(snap)
         rows = self.mirror.history(PLOT_WINDOW_S)
         if rows:
             step = max(1, len(rows) // PLOT_POINTS)
@@ -237,6 +277,28 @@ class VizServer:
             self._state_md.content = _state_markdown(snap)
             self._update_ultrasound()
         self.updates += 1
+
+
+def mri_tip_marker(
+    snap: dict[str, Any],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]] | None:
+    """Where to draw the MR-tracked tip: its position (bench frame, m) and a (1, 2, 3) segment
+    from it ``MRI_DIRECTION_MM`` along its direction; None when no MR estimator has a tip (the
+    snapshot's estimator rows carry ``tip_mm`` and ``direction``, scanner frame, mm)."""
+    for row in snap.get("angles") or []:
+        if row.get("kind") != "mri_bend_angle":
+            continue
+        tip_mm, direction = row.get("tip_mm"), row.get("direction")
+        if not tip_mm or not direction or None in (*tip_mm, *direction):
+            continue
+        tip = np.asarray(tip_mm, dtype=np.float64) * MM
+        u = np.asarray(direction, dtype=np.float64)
+        norm = float(np.linalg.norm(u))
+        if tip.shape != (3,) or u.shape != (3,) or not np.isfinite(norm) or norm == 0.0:
+            continue
+        ahead = tip + (MRI_DIRECTION_MM * MM / norm) * u
+        return tip, np.stack([tip, ahead])[None].astype(np.float32)
+    return None
 
 
 def _fbg_lines(snap: dict[str, Any]) -> list[str]:

@@ -1,4 +1,13 @@
-"""Parameter models of the simulated backends (light: no heavy imports here)."""
+"""Parameter models of the simulated backends (light: no heavy imports here).
+
+The trackers' latencies (``latency_s``: from the instant the twin's needle is measured to the
+sample reaching the bench) are assumptions, not figures from the papers: seed 000 calls its
+ultrasound and EM feedback "real time" and gives no delay for either, and seed 003 gives the
+MR-tracking rate (~15 Hz) and precision (0.6 mm) but no latency. Each default is the order of
+magnitude the measurement chain implies, reasoned in its model's docstring; a bench that
+measures its own (a tracker's time stamps against the host's receive times, or a step of the
+needle seen by the tracker and by the encoders) should set it in its bench file.
+"""
 
 from __future__ import annotations
 
@@ -28,8 +37,21 @@ class SensorMount(_Params):
 
 
 class SimEmParams(_Params):
+    """An EM tracker's sensors on the twin's needle (seed 000, section 2.3: NDI 3D Guidance,
+    Model 55 sensors), with noise and latency.
+
+    ``latency_s`` = 8 ms is an assumption (the papers give none): a pose is solved from a
+    completed measurement cycle of the transmitter's coils and then sent over USB, so when it
+    reaches the host it describes the needle between half and one measurement period ago
+    (5-10 ms at the 100 Hz here; 2-50 ms over the 20-255 Hz allowed), plus about a
+    millisecond of transfer: 6-11 ms at 100 Hz, of which 8 ms is the middle. Seed 000's
+    +/-2 deg EM bend fluctuation is noise, not delay; the latency matters for the loop's phase
+    margin, not for the accuracy at rest."""
+
     rate_hz: float = Field(100.0, ge=20, le=255, description="3D Guidance allows 20-255 Hz")
-    latency_s: float = Field(0.008, ge=0, le=0.5)
+    latency_s: float = Field(
+        0.008, ge=0, le=0.5, description="measurement to the host; assumed, see the docstring"
+    )
     sensors: tuple[SensorMount, ...] = (
         SensorMount(name="distal", s_from_tip_mm=1.0),
         SensorMount(name="proximal", s_from_tip_mm=40.0),
@@ -42,8 +64,20 @@ class SimEmParams(_Params):
 
 
 class SimMriParams(_Params):
+    """Two MR tracking coils on the twin's needle (seed 003, section IV-C: ~15 Hz, 0.6 x 0.6 x
+    0.6 mm per coil).
+
+    ``latency_s`` = 50 ms is an assumption (seed 003 gives the rate and the precision, no
+    delay): a coil's position exists only once the tracking sequence has acquired its
+    projections (seed 003: 3 averages and 4 phase ditherings per projection, a frame every
+    ~67 ms), and then the scanner finds the peaks and its bridge sends the result over the
+    network; the measurement is time-stamped at acquisition and arrives within about one
+    tracking frame, which 50 ms (three quarters of a frame) stands for."""
+
     rate_hz: float = Field(15.0, gt=0, le=60)
-    latency_s: float = Field(0.05, ge=0, le=1.0)
+    latency_s: float = Field(
+        0.05, ge=0, le=1.0, description="acquisition to the host; assumed, see the docstring"
+    )
     coils: tuple[SensorMount, ...] = (
         SensorMount(name="coil_distal", s_from_tip_mm=5.0),
         SensorMount(name="coil_proximal", s_from_tip_mm=25.0),
@@ -57,7 +91,14 @@ class SimUltrasoundParams(_Params):
     ``fps`` is the display the grabber samples; ``bmode_fps`` the scanner's B-mode rate: below
     ``fps`` the display repeats frames, as the real scanner does, and only the new ones reach
     the bench (the capture driver drops the repeats). The in-process backend and the emulator
-    share these fields, so a bench on the simulated clock sees the emulated scanner's noise."""
+    share these fields, so a bench on the simulated clock sees the emulated scanner's noise.
+
+    ``latency_s`` = 50 ms is an assumption (seed 000, section 2.2, grabs the ECO 5's frames
+    "in real time" through the Epiphan Av.io HD and gives no delay): the scanner forms and
+    scan-converts a B-mode image, shows it on its video output, and the grabber captures
+    that display and sends it over USB (UVC); each of the display and the capture holds a
+    frame for up to a frame period, 33 ms at 30 fps, so an image reaches the host about one
+    to two display frames after the echoes were received, and 50 ms is the middle of that."""
 
     fps: float = Field(30.0, gt=0, le=120)
     bmode_fps: float | None = Field(
@@ -80,7 +121,9 @@ class SimUltrasoundParams(_Params):
     mm_per_px: float = Field(0.1, gt=0)
     plane_z_mm: float = Field(118.0, description="where the transverse image plane cuts the needle")
     needle_depth_mm: float = Field(20.0, gt=0, description="probe face to needle axis")
-    latency_s: float = Field(0.05, ge=0, le=1.0)
+    latency_s: float = Field(
+        0.05, ge=0, le=1.0, description="echoes to the host; assumed, see the docstring"
+    )
     speckle_frames: int = Field(8, ge=1, le=64)
     # The scanner as hardware.ultrasound.render draws it (seed 000, section 2.2: an L7 linear
     # probe on a CHISON ECO 5, the needle in a water bath).

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from backend.cli import build
-from tests.unit.test_us_tip import frame_at, scanner
+from tests.unit.test_us_tip import frame_at, noise_image, scanner, wire_phantom
 
 
 def run(*args: str) -> tuple[int, str, str]:
@@ -110,3 +110,74 @@ def test_unreadable_files_fail_clearly(
     assert what in err
     assert str(path) in err
     assert "Traceback" not in err + out
+
+
+def test_the_scale_from_a_calibration_image_for_every_file(tmp_path: Path) -> None:
+    """A screen without a depth scale, calibrated on a wire phantom imaged at the same depth
+    setting (0.1 mm per px, wires 5 mm apart)."""
+    world, us = scanner("water", 4, overlay=False)
+    still = tmp_path / "bare.png"
+    cv2.imwrite(str(still), frame_at(world, us, 11.0))
+    truth = us.tip_pixel(0.0)
+    assert truth is not None
+    phantom = tmp_path / "wires.png"
+    cv2.imwrite(str(phantom), wire_phantom(us.params.mm_per_px, spacing_mm=5.0))
+    code, out, err = run(
+        "ultrasound", "detect", str(still), str(still), "--json",
+        "--calibration-image", str(phantom), "--target-spacing-mm", "5",
+    )  # fmt: skip
+    assert code == 0, err
+    data = json.loads(out)
+    assert len(data["frames"]) == 2
+    row = data["frames"][0]
+    assert row["found"] is True
+    assert row["x_px"] == pytest.approx(truth[0], abs=0.2)
+    for calib in data["calibration"]:
+        assert calib["from"] == "calibration image"
+        assert calib["calibration_image"] == str(phantom)
+        assert calib["mm_per_px"] == pytest.approx(us.params.mm_per_px, rel=0.01)
+        assert row["x_mm"] == pytest.approx(row["x_px"] * calib["mm_per_px"], abs=1e-3)
+    # the spacing sets the scale: the same image read as wires 10 mm apart is twice as coarse
+    code, out, err = run(
+        "ultrasound", "detect", str(still), "--json",
+        "--calibration-image", str(phantom), "--target-spacing-mm", "10",
+    )  # fmt: skip
+    assert code == 0, err
+    assert json.loads(out)["calibration"][0]["mm_per_px"] == pytest.approx(0.2, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("image", "options", "what"),
+    [
+        ("garbage", ["--target-spacing-mm", "5"], "not an image"),
+        ("absent", ["--target-spacing-mm", "5"], "no such file"),
+        ("noise", ["--target-spacing-mm", "5"], "targets"),
+        ("wires", [], "needs --target-spacing-mm"),
+        ("wires", ["--target-spacing-mm", "5", "--mm-per-px", "0.1"], "not both"),
+        (None, ["--target-spacing-mm", "5"], "needs --calibration-image"),
+    ],
+)
+def test_a_bad_calibration_image_or_options_fail_clearly(
+    tmp_path: Path, image: str | None, options: list[str], what: str
+) -> None:
+    world, us = scanner("water", 4, overlay=False)
+    still = tmp_path / "bare.png"
+    cv2.imwrite(str(still), frame_at(world, us, 0.0))
+    files = {
+        "garbage": b"\x89PNG\r\n\x1a\n truncated",
+        "noise": cv2.imencode(".png", noise_image())[1].tobytes(),
+        "wires": cv2.imencode(".png", wire_phantom(0.1))[1].tobytes(),
+    }
+    args = ["ultrasound", "detect", str(still), "--json", *options]
+    if image is not None:
+        path = tmp_path / f"{image}.png"
+        if image in files:
+            path.write_bytes(files[image])
+        args += ["--calibration-image", str(path)]
+    code, out, err = run(*args)
+    assert code == 2
+    assert what in err
+    if image in ("garbage", "absent", "noise"):
+        assert f"calibration image {tmp_path / f'{image}.png'}" in err
+    assert "Traceback" not in err + out
+    assert out == ""

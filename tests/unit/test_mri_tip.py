@@ -8,6 +8,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,10 @@ from backend.estimation.mri_tip import (
     tip_error_std_mm,
 )
 from backend.models.notched_needle import NotchedNeedle
+from backend.recording.encode import encode
+from backend.recording.reader import SessionReader
+from backend.recording.writer import SessionRecorder
+from backend.records import AngleEstimate, TipEstimate
 from backend.twin import Twin
 from hardware.clock import SimClock, WallClock
 from hardware.errors import BenchError
@@ -119,7 +124,7 @@ def test_bend_and_tip_match_the_twins_truth_exactly_without_noise(
     d, _ = twin.body_pose(DISTAL_MM)
     p, _ = twin.body_pose(PROXIMAL_MM)
     est = MriBendAngle(cfg(tip_beyond_distal_mm=DISTAL_MM))
-    (angle,) = est.update(frame(d, p))
+    angle, _tip = est.update(frame(d, p))
     assert angle.angle_deg == pytest.approx(truth_deg, abs=1e-9)
     assert angle.quality is Quality.OK
     assert (angle.seq, angle.device_time_s, angle.source) == (1, 101.0, "mri_angle")
@@ -130,6 +135,57 @@ def test_bend_and_tip_match_the_twins_truth_exactly_without_noise(
     assert est.latest_tip.spacing_mm == pytest.approx(PROXIMAL_MM - DISTAL_MM, abs=1e-9)
 
 
+def test_each_frame_gives_the_bend_and_the_tip_pose_as_frozen_records() -> None:
+    """The bend for the controller, and beside it the pose the bend came from (seed 003,
+    Fig. 11): tip, unit direction, the coils, stamped like the frame."""
+    p_p = np.array([2.0, -1.0, 80.0])
+    u = np.array([math.sin(0.2), 0.0, math.cos(0.2)])
+    p_d = p_p + 20.0 * u
+    est = MriBendAngle(cfg(tip_beyond_distal_mm=5.0))
+    angle, tip = est.update(frame(p_d, p_p, seq=7))
+    assert isinstance(angle, AngleEstimate)
+    assert isinstance(tip, TipEstimate)
+    assert (tip.seq, tip.host_time_s, tip.device_time_s) == (7, 7.0, 107.0)
+    assert (tip.source, tip.quality) == ("mri_angle", Quality.OK)
+    assert (angle.seq, angle.host_time_s, angle.device_time_s) == (7, 7.0, 107.0)
+    np.testing.assert_allclose(tip.tip_mm, p_d + 5.0 * u, atol=1e-12)
+    np.testing.assert_allclose(tip.direction, u, atol=1e-12)
+    assert math.fsum(v * v for v in tip.direction) == pytest.approx(1.0, abs=1e-12)
+    assert tip.angle_deg == angle.angle_deg == pytest.approx(math.degrees(0.2), abs=1e-9)
+    assert tip.distal_mm == tuple(p_d)
+    assert tip.proximal_mm == tuple(p_p)
+    assert tip.spacing_mm == pytest.approx(20.0, abs=1e-12)
+    assert est.latest_tip is tip
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tip.tip_mm = (0.0, 0.0, 0.0)  # type: ignore[misc]
+
+
+def test_tip_estimates_are_recorded_and_read_back_from_a_session(tmp_path: Path) -> None:
+    """The recorder writes every bus topic: a TipEstimate gets its JSON schema from its fields
+    and reads back as the same record (the reader knows ``backend.records``)."""
+    est = MriBendAngle(cfg())
+    tips = []
+    for k in range(5):
+        p_p = np.array([0.1 * k, 0.0, 0.0])
+        _angle, tip = est.update(frame(p_p + np.array([1.0, 0.2, 20.0]), p_p, seq=k + 1))
+        assert isinstance(tip, TipEstimate)
+        tips.append(tip)
+    encoded = encode(tips[0])
+    assert encoded.schema_name == "needlebench.TipEstimate"
+    assert encoded.schema["properties"]["tip_mm"]["type"] == "array"
+    assert encoded.schema["properties"]["direction"]["items"]["type"] == "number"
+    path = tmp_path / "tips.mcap"
+    rec = SessionRecorder(path, {"bench": "test"})
+    for tip in tips:
+        rec.offer("estimates/mri_angle/tip", tip)
+    summary = rec.stop()
+    assert summary["topics"]["estimates/mri_angle/tip"]["written"] == len(tips)
+    with SessionReader(path) as reader:
+        back = [m.sample for m in reader.messages(topics=["estimates/mri_angle/tip"])]
+    assert back == tips
+    assert all(type(b) is TipEstimate and b.quality is Quality.OK for b in back)
+
+
 def test_coils_straddling_the_flexure_read_the_chord_not_the_bend() -> None:
     """On FS I (3 mm tip) the coils at 5 and 25 mm have most of the flexure beyond the distal
     coil: the estimator measures their chord exactly, which turns by only 0.11 of the bend."""
@@ -137,7 +193,7 @@ def test_coils_straddling_the_flexure_read_the_chord_not_the_bend() -> None:
     truth_deg = twin.truth().bend_deg
     d, _ = twin.body_pose(DISTAL_MM)
     p, _ = twin.body_pose(PROXIMAL_MM)
-    (angle,) = MriBendAngle(cfg()).update(frame(d, p))
+    angle, _tip = MriBendAngle(cfg()).update(frame(d, p))
     chord = np.asarray(d) - np.asarray(p)
     assert angle.angle_deg == pytest.approx(math.degrees(math.atan2(chord[0], chord[2])), abs=1e-9)
     assert angle.angle_deg / truth_deg == pytest.approx(0.111, abs=0.005)
@@ -180,7 +236,7 @@ def test_axes_in_a_rotated_scanner_frame() -> None:
     p_p = np.array([10.0, 20.0, 30.0])
     p_d = p_p + 20.0 * (math.cos(theta) * shaft + math.sin(theta) * bend)
     est = MriBendAngle(cfg(shaft_axis=tuple(shaft), bend_axis=(0.0, 0.3, 2.0)))
-    (angle,) = est.update(frame(p_d, p_p))
+    angle, _tip = est.update(frame(p_d, p_p))
     assert angle.angle_deg == pytest.approx(7.0, abs=1e-9)
     flipped = MriBendAngle(cfg(shaft_axis=tuple(shaft), bend_axis=tuple(-bend)))
     assert flipped.update(frame(p_d, p_p))[0].angle_deg == pytest.approx(-7.0, abs=1e-9)
@@ -190,7 +246,7 @@ def test_out_of_plane_motion_is_left_out_of_the_angle() -> None:
     p_p = np.zeros(3)
     p_d = np.array([math.sin(0.1), math.sin(0.05), math.cos(0.1)]) * 20.0
     est = MriBendAngle(cfg())
-    (angle,) = est.update(frame(p_d, p_p))
+    angle, _tip = est.update(frame(p_d, p_p))
     assert angle.angle_deg == pytest.approx(math.degrees(math.atan2(p_d[0], p_d[2])), abs=1e-9)
     assert est.latest_tip is not None
     # the bending plane's normal is shaft x bend = z x x = +y
@@ -212,7 +268,7 @@ def test_unusable_frames_give_no_angle_and_keep_the_last_tip(
 ) -> None:
     est = MriBendAngle(cfg())
     good = est.update(frame((1.0, 0.0, 20.0), (0.0, 0.0, 0.0)))
-    assert len(good) == 1
+    assert [type(r) for r in good] == [AngleEstimate, TipEstimate]
     kept = est.latest_tip
     assert est.update(frame(distal, proximal, seq=2, **quality)) == []
     assert est.rejected == 1
@@ -225,8 +281,9 @@ def test_a_frame_without_one_coil_and_degraded_coils() -> None:
     only = PoseSample(seq=1, host_time_s=0.0, tools=(ToolPose("coil_distal", (0, 0, 1), ID),))
     assert est.update(only) == []
     assert est.rejected_reasons == {"coil_absent": 1}
-    (angle,) = est.update(frame((0, 0, 20), (0, 0, 0), d=Quality.DEGRADED))
+    angle, tip = est.update(frame((0, 0, 20), (0, 0, 0), d=Quality.DEGRADED))
     assert angle.quality is Quality.DEGRADED
+    assert tip.quality is Quality.DEGRADED
 
 
 @pytest.mark.parametrize(
@@ -269,7 +326,9 @@ def test_bend_over_loopback_against_the_twins_truth() -> None:
                 samples += dev.drain()
             time.sleep(0.005)
     assert len(samples) >= 24
-    angles = [a.angle_deg for s in samples[:24] for a in est.update(s)]
+    angles = [
+        a.angle_deg for s in samples[:24] for a in est.update(s) if isinstance(a, AngleEstimate)
+    ]
     assert len(angles) == 24
     assert truth_deg < -5.0
     sigma = bend_error_std_deg(NOISE_MM, PROXIMAL_MM - DISTAL_MM)  # 2.43 deg

@@ -31,6 +31,7 @@ from backend.config import (
 )
 from backend.estimation.us_angle import UltrasoundBendAngle
 from backend.estimation.us_tip import TipDetector
+from backend.records import AngleEstimate
 from backend.twin import Twin
 from hardware.clock import SimClock, WallClock
 from hardware.errors import DeviceInitError
@@ -330,7 +331,7 @@ def test_shipped_sway_gives_the_papers_bend_fluctuation() -> None:
     )
     est = UltrasoundBendAngle(config, FS1)
     clock.advance(10.0)
-    bends = [e.angle_deg for f in us.drain() for e in est.update(f)]
+    bends = [e.angle_deg for f in us.drain() for e in est.update(f) if isinstance(e, AngleEstimate)]
     assert len(bends) >= 195
     assert float(np.std(bends, ddof=1)) == pytest.approx(0.23, abs=0.05)
     assert float(np.mean(bends)) == pytest.approx(BEND_DEG, abs=0.1)

@@ -15,18 +15,24 @@ import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from backend.config import (
+    ConfigError,
     NotchedNeedleConfig,
     UltrasoundAngleConfig,
     UltrasoundDetectorConfig,
+    load_bench,
     load_needle,
 )
 from backend.estimation.us_angle import (
@@ -36,6 +42,7 @@ from backend.estimation.us_angle import (
 )
 from backend.estimation.us_tip import (
     FrameError,
+    GreyImage,
     Outcome,
     TipDetector,
     as_grey,
@@ -43,14 +50,19 @@ from backend.estimation.us_tip import (
     find_image_region,
     image_region,
     overlay,
+    scale_from_calibration_image,
     scale_from_targets,
 )
+from backend.recording.decode import fast_decoder
+from backend.recording.encode import encode
+from backend.records import AngleEstimate, PlaneTipEstimate
 from backend.twin.world import PosedNeedle
 from hardware.clock import SimClock
 from hardware.registry import DeviceContext
 from hardware.samples import FrameSample, Quality
 from hardware.sim.params import SimUltrasoundParams
 from hardware.sim.ultrasound import SimUltrasound
+from hardware.ultrasound.params import UltrasoundEmulatorParams
 from hardware.ultrasound.render import depth_ticks
 from tests.conftest import ROOT
 
@@ -86,6 +98,11 @@ def angle_config(us: SimUltrasound, **kw: object) -> UltrasoundAngleConfig:
     )
 
 
+def angles(records: list[Any]) -> list[AngleEstimate]:
+    """The bend estimates among what the estimator gave (the tip in the plane goes beside)."""
+    return [r for r in records if isinstance(r, AngleEstimate)]
+
+
 def sample(image: npt.NDArray[np.generic], k: int) -> FrameSample:
     return FrameSample(
         seq=k,
@@ -117,44 +134,94 @@ def sweep_with_gaps(us: SimUltrasound, world: PosedNeedle, n: int, gap: int) -> 
 
 
 # -- the acceptance -----------------------------------------------------------------------------
-def test_bend_from_2000_rendered_frames_within_0_2_deg_and_1_mm_and_no_false_positions() -> None:
-    t0 = time.perf_counter()
-    angle_err: list[float] = []
-    pos_err_mm: list[float] = []
-    missed = needle_free = false_positions = 0
-    seeds = (1, 2, 3, 4)
-    per = 2000 // (2 * len(seeds))
+@dataclass
+class SweepErrors:
+    """What a sweep of rendered frames gave against the truth."""
+
+    angle_err_deg: list[float]
+    pos_err_mm: list[float]
+    missed: int
+    needle_free: int
+    false_positions: int
+
+    @property
+    def needle_frames(self) -> int:
+        return len(self.angle_err_deg) + self.missed
+
+
+def sweep_errors(
+    total: int, seeds: tuple[int, ...], gap: int, jpeg_quality: int | None = None
+) -> SweepErrors:
+    """``total`` needle frames sweeping -30..+30 deg in the water bath and the gel phantom,
+    ``len(seeds)`` sweeps in each, with needle-free frames (``sweep_with_gaps``); each frame
+    through a JPEG of ``jpeg_quality`` first and decoded to BGR, as the emulated grabber
+    stream reaches the capture driver, when given."""
+    out = SweepErrors([], [], 0, 0, 0)
+    per = total // (2 * len(seeds))
     for medium in ("water", "air"):  # the bath of seed 000, and an air world's gel phantom
         for seed in seeds:
             world, us = scanner(medium, seed)
             mm = us.renderer.layout.mm_per_px
             est = UltrasoundBendAngle(angle_config(us), FS1)  # scale from the depth scale
-            for k, shot in enumerate(sweep_with_gaps(us, world, per, gap=15)):
-                out = est.update(sample(shot.image, k))
+            for k, shot in enumerate(sweep_with_gaps(us, world, per, gap=gap)):
+                image = (
+                    shot.image if jpeg_quality is None else through_jpeg(shot.image, jpeg_quality)
+                )
+                got = angles(est.update(sample(image, k)))
                 assert est.latest is not None
                 det = est.latest.detection
                 if shot.bend_deg is None:
-                    needle_free += 1
-                    false_positions += int(det.found or bool(out))
+                    out.needle_free += 1
+                    out.false_positions += int(det.found or bool(got))
                     continue
-                if not out:
-                    missed += 1
+                if not got:
+                    out.missed += 1
                     continue
                 assert det.x_px is not None
                 assert det.y_px is not None
                 assert shot.centre_px
-                angle_err.append(abs(out[0].angle_deg - shot.bend_deg))
+                out.angle_err_deg.append(abs(got[0].angle_deg - shot.bend_deg))
                 dist = math.hypot(det.x_px - shot.centre_px[0], det.y_px - shot.centre_px[1])
-                pos_err_mm.append(dist * mm)
+                out.pos_err_mm.append(dist * mm)
             assert est.mm_per_px == pytest.approx(mm, rel=1e-3)
-    n = len(angle_err) + missed
-    assert n == 2000
-    assert missed <= 0.005 * n, f"{missed} needle frames not found"
-    assert float(np.mean(angle_err)) <= 0.2
-    assert max(pos_err_mm) <= 1.0
-    assert needle_free == 2 * len(seeds) * 30
-    assert false_positions == 0
+    return out
+
+
+def through_jpeg(image: npt.NDArray[np.uint8], quality: int) -> npt.NDArray[np.uint8]:
+    ok, buf = cv2.imencode(".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY), quality])
+    assert ok
+    return np.asarray(cv2.imdecode(buf, cv2.IMREAD_COLOR), np.uint8)
+
+
+def assert_within_issue_6_bounds(got: SweepErrors, total: int, needle_free: int) -> None:
+    assert got.needle_frames == total
+    assert got.missed <= 0.005 * total, f"{got.missed} needle frames not found"
+    assert float(np.mean(got.angle_err_deg)) <= 0.2
+    assert max(got.pos_err_mm) <= 1.0
+    assert got.needle_free == needle_free
+    assert got.false_positions == 0
+
+
+def test_bend_from_2000_rendered_frames_within_0_2_deg_and_1_mm_and_no_false_positions() -> None:
+    t0 = time.perf_counter()
+    seeds = (1, 2, 3, 4)
+    got = sweep_errors(2000, seeds, gap=15)
+    assert_within_issue_6_bounds(got, 2000, needle_free=2 * len(seeds) * 30)
     assert time.perf_counter() - t0 < 60.0
+
+
+def test_the_same_bounds_hold_through_the_grabber_streams_jpeg() -> None:
+    """The emulated scanner streams its screen as JPEG (``UltrasoundEmulatorParams``'s
+    quality): its 8 x 8 blocks and quantised speckle must not move the ring's centre either."""
+    quality = UltrasoundEmulatorParams().jpeg_quality
+    assert quality < 100  # lossy, or this would test nothing
+    seeds = (1, 2)
+    got = sweep_errors(300, seeds, gap=8, jpeg_quality=quality)
+    assert_within_issue_6_bounds(got, 300, needle_free=2 * len(seeds) * 16)
+    # the JPEG is really lossy where the needle is: the frames differ from the rendered ones
+    world, us = scanner("water", 1)
+    raw = frame_at(world, us, 10.0)
+    assert np.abs(as_grey(through_jpeg(raw, quality)).astype(int) - raw).mean() > 0.5
 
 
 def test_needle_free_screens_never_give_a_position() -> None:
@@ -260,7 +327,7 @@ def test_estimate_quality_is_degraded_exactly_when_confidence_is_low() -> None:
     for k, keep in enumerate(np.linspace(1.0, 0.3, 15)):
         est = UltrasoundBendAngle(angle_config(us, mm_per_px=us.params.mm_per_px), FS1)
         faded = np.clip(keep * img + (1.0 - keep) * med, 0, 255).astype(np.uint8)
-        out = est.update(sample(faded, k))
+        out = angles(est.update(sample(faded, k)))
         assert est.latest is not None
         det = est.latest.detection
         if not out:
@@ -290,17 +357,153 @@ def test_no_depth_scale_without_the_overlay() -> None:
     assert depth_scale(frame_at(world, us, 0.0)) is None
 
 
-def test_scale_from_a_wire_phantom_image() -> None:
+def wire_phantom(mm_per_px: float, spacing_mm: float = 5.0, wires: int = 6) -> GreyImage:
+    """A wire phantom's image: a vertical line of point targets ``spacing_mm`` apart, slightly
+    tilted, on speckle-like noise, at ``mm_per_px``."""
     rng = np.random.default_rng(3)
     img = rng.normal(40, 8, (480, 640)).clip(0, 255).astype(np.uint8)
-    mm_per_px, spacing_mm = 0.085, 5.0
-    for j in range(6):  # a vertical line of wires, 5 mm apart, slightly tilted
+    for j in range(wires):
         row = 60.0 + j * spacing_mm / mm_per_px
         col = 300.0 + 0.05 * (row - 60.0)
         cv2.circle(img, (round(col * 16), round(row * 16)), 3 * 16, 230, -1, cv2.LINE_AA, 4)
-    assert scale_from_targets(img, spacing_mm) == pytest.approx(mm_per_px, rel=0.01)
+    return img
+
+
+def noise_image() -> GreyImage:
+    return np.random.default_rng(4).normal(40, 8, (480, 640)).clip(0, 255).astype(np.uint8)
+
+
+def test_scale_from_a_wire_phantom_image() -> None:
+    assert scale_from_targets(wire_phantom(0.085), 5.0) == pytest.approx(0.085, rel=0.01)
     with pytest.raises(ValueError, match="targets"):
-        scale_from_targets(rng.normal(40, 8, (480, 640)).clip(0, 255).astype(np.uint8), 5.0)
+        scale_from_targets(noise_image(), 5.0)
+
+
+def test_scale_from_a_calibration_image_file_or_why_not(tmp_path: Path) -> None:
+    good = tmp_path / "wires.png"
+    cv2.imwrite(str(good), wire_phantom(0.12, spacing_mm=4.0))
+    assert scale_from_calibration_image(good, 4.0) == pytest.approx(0.12, rel=0.01)
+    assert scale_from_calibration_image(str(good), 8.0) == pytest.approx(0.24, rel=0.01)
+    garbage = tmp_path / "garbage.png"
+    garbage.write_bytes(b"\x89PNG not really")
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), noise_image())
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.zeros((8, 8), np.uint8))
+    for path, spacing, why in (
+        (tmp_path / "absent.png", 5.0, "no such file"),
+        (garbage, 5.0, "not an image"),
+        (blank, 5.0, "targets"),
+        (tiny, 5.0, "too small"),
+        (good, 0.0, "must be > 0"),
+        (good, math.nan, "must be > 0"),
+    ):
+        with pytest.raises(ValueError, match=why) as err:
+            scale_from_calibration_image(path, spacing)
+        assert str(path) in str(err.value)
+
+
+def test_a_calibration_image_goes_with_its_spacing_and_instead_of_mm_per_px(
+    tmp_path: Path,
+) -> None:
+    image = tmp_path / "wires.png"
+    cv2.imwrite(str(image), wire_phantom(0.1))
+    base = {
+        "name": "us_angle",
+        "kind": "ultrasound_angle",
+        "device": "us",
+        "plane_z_mm": 118.0,
+        "straight_px": (320.0, 240.0),
+    }
+    cfg = UltrasoundAngleConfig(**base, calibration_image=str(image), target_spacing_mm=5.0)
+    assert cfg.calibration_image == str(image)
+    # relative to the bench file's directory when one is loaded
+    rel = UltrasoundAngleConfig.model_validate(
+        {**base, "calibration_image": "wires.png", "target_spacing_mm": 5.0},
+        context={"bench_dir": tmp_path},
+    )
+    assert rel.calibration_image == str(image.resolve())
+    for extra, why in (
+        ({"calibration_image": str(image)}, "go together"),
+        ({"target_spacing_mm": 5.0}, "go together"),
+        ({"calibration_image": str(image), "target_spacing_mm": 5.0, "mm_per_px": 0.1}, "not both"),
+        ({"calibration_image": str(tmp_path / "nope.png"), "target_spacing_mm": 5.0}, "not found"),
+        ({"calibration_image": str(image), "target_spacing_mm": 0.0}, "greater than 0"),
+    ):
+        with pytest.raises(ValidationError, match=why):
+            UltrasoundAngleConfig(**base, **extra)
+
+
+def test_the_estimator_takes_its_scale_from_the_calibration_image(tmp_path: Path) -> None:
+    """A screen without a depth scale, the scale measured once on the wire phantom."""
+    world, us = scanner("water", 2, overlay=False)
+    image = tmp_path / "wires.png"
+    cv2.imwrite(str(image), wire_phantom(us.params.mm_per_px))
+    cfg = angle_config(us, calibration_image=str(image), target_spacing_mm=5.0)
+    est = UltrasoundBendAngle(cfg, FS1)
+    assert est.mm_per_px == pytest.approx(us.params.mm_per_px, rel=0.01)
+    assert est.summary()["scale_from"] == "calibration image"
+    (angle,) = angles(est.update(sample(frame_at(world, us, 12.0), 0)))
+    assert angle.angle_deg == pytest.approx(12.0, abs=0.3)
+    assert est.stats.uncalibrated == 0
+    cv2.imwrite(str(image), noise_image())  # a phantom image that shows no targets
+    with pytest.raises(ValueError, match=r"estimator 'us_angle': calibration image .*targets"):
+        UltrasoundBendAngle(cfg, FS1)
+
+
+def test_a_bench_files_calibration_image_is_relative_to_it(tmp_path: Path) -> None:
+    src = ROOT / "configs" / "sim-us.yaml"
+    data = yaml.safe_load(src.read_text())
+    data["needle"] = str(src.parent / data["needle"])
+    observer = data["controller"]["observer"]
+    observer["plant_file"] = str(src.parent / observer["plant_file"])
+    us = next(e for e in data["estimators"] if e["name"] == "us_angle")
+    us.update(calibration_image="calib/wires.png", target_spacing_mm=5.0)
+    bench_file = tmp_path / "bench.yaml"
+    bench_file.write_text(yaml.safe_dump(data, sort_keys=False))
+    (tmp_path / "calib").mkdir()
+    cv2.imwrite(str(tmp_path / "calib" / "wires.png"), wire_phantom(0.1))
+    loaded = next(e for e in load_bench(bench_file).file.estimators if e.name == "us_angle")
+    assert isinstance(loaded, UltrasoundAngleConfig)
+    assert loaded.calibration_image == str((tmp_path / "calib" / "wires.png").resolve())
+    (tmp_path / "calib" / "wires.png").unlink()
+    with pytest.raises(ConfigError, match=r"calibration image 'calib/wires\.png' not found"):
+        load_bench(bench_file)
+
+
+def test_each_frame_with_a_bend_gives_the_tip_in_the_image_plane_beside_it() -> None:
+    world, us = scanner("water", 3)
+    est = UltrasoundBendAngle(angle_config(us), FS1)
+    out = est.update(sample(frame_at(world, us, -14.0, 1), 1))
+    assert [type(r) for r in out] == [AngleEstimate, PlaneTipEstimate]
+    angle, tip = out
+    assert isinstance(tip, PlaneTipEstimate)
+    assert est.latest is not None
+    det = est.latest.detection
+    truth = us.tip_pixel(0.0)
+    assert truth is not None
+    assert (tip.seq, tip.host_time_s, tip.device_time_s) == (
+        angle.seq,
+        angle.host_time_s,
+        angle.device_time_s,
+    )
+    assert (tip.source, tip.quality, tip.angle_deg) == ("us_angle", angle.quality, angle.angle_deg)
+    assert (tip.x_px, tip.y_px, tip.confidence) == (det.x_px, det.y_px, det.confidence)
+    assert math.hypot(tip.x_px - truth[0], tip.y_px - truth[1]) < 0.3
+    # the offsets from the straight needle's crossing: where the bend put the crossing (the
+    # renderer's plane section), and in the bending plane
+    straight = us.renderer.layout.pixel_of(0.0, us.params.needle_depth_mm)
+    assert tip.lateral_mm == pytest.approx((truth[0] - straight[0]) * 0.1, abs=0.03)
+    assert tip.lateral_mm < -1.0  # a negative bend moves it toward -x
+    assert abs(tip.depth_mm) < 0.05
+    assert (tip.lateral_mm, tip.depth_mm) == (est.latest.lateral_mm, est.latest.depth_mm)
+    assert est.update(sample(us.renderer.render_section(None, 2), 2)) == []  # no needle
+    # a session records it like any record, and reads it back as one
+    encoded = encode(tip)
+    assert encoded.schema_name == "needlebench.PlaneTipEstimate"
+    decode = fast_decoder(PlaneTipEstimate)
+    assert decode is not None
+    assert decode(encoded.data) == tip
 
 
 # -- bad input and the overlay --------------------------------------------------------------------
@@ -407,7 +610,7 @@ def test_estimator_counts_and_unreachable_offsets() -> None:
     est.update(sample(np.zeros((480, 640), np.float32), 2))
     assert est.stats.bad_frames == 1
     assert "8-bit" in (est.stats.last_error or "")
-    out = est.update(sample(frame_at(world, us, -17.0, 3), 3))
+    out = angles(est.update(sample(frame_at(world, us, -17.0, 3), 3)))
     assert len(out) == 1
     assert out[0].angle_deg == pytest.approx(-17.0, abs=0.2)
     assert out[0].source == "us_angle"
@@ -443,7 +646,7 @@ def test_estimator_on_its_worker_thread() -> None:
             assert est.update(sample(frame_at(world, us, bend, k), k)) == []
             deadline = time.monotonic() + 5.0
             while time.monotonic() < deadline:
-                out = est.poll()
+                out = angles(est.poll())
                 if out:
                     got.extend(out)
                     break
