@@ -100,6 +100,9 @@ class StyletTubeConfig(_Model):
     inner_radius_mm: float = Field(gt=0)
     youngs_modulus_gpa: float = Field(gt=0)
     plateau_stress_mpa: float = Field(gt=0)
+    lower_plateau_stress_mpa: float | None = Field(
+        None, lt=0, description="compressive plateau; unset: as strong as in tension"
+    )
 
 
 class CutoutConfig(_Model):
@@ -120,6 +123,8 @@ class CatheterConfig(_Model):
     inner_diameter_mm: float = Field(gt=0)
     outer_diameter_mm: float = Field(gt=0)
     youngs_modulus_gpa: float = Field(gt=0)
+    plateau_stress_mpa: float | None = Field(None, gt=0, description="unset: never limits")
+    lower_plateau_stress_mpa: float | None = Field(None, lt=0, description="compressive")
 
 
 class StyletConfig(_Model):
@@ -156,6 +161,9 @@ class StyletConfig(_Model):
             base_to_cutouts_mm=self.base_to_cutouts_mm,
             cutouts_to_tip_mm=self.cutouts_to_tip_mm,
             friction_coefficient=self.friction_coefficient,
+            tube_lower_plateau_stress_mpa=self.tube.lower_plateau_stress_mpa,
+            catheter_plateau_stress_mpa=self.catheter.plateau_stress_mpa,
+            catheter_lower_plateau_stress_mpa=self.catheter.lower_plateau_stress_mpa,
         )
 
     @model_validator(mode="after")

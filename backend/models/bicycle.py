@@ -11,16 +11,20 @@ and the discrete model advances g by exp((u1 V1 + u2 V2) dt) per step (eq. 3). T
 (v, w) with v first, as ``viser.transforms.SE3`` orders them.
 
 Identifiability, which follows from V1 itself: phi and l1 enter the motion only through the
-curvature kappa = tan(phi) / l1, so no tip path can tell them apart. What tip paths determine is
-kappa (every trial) and l2 (through the kink a 180 deg spin puts in the tip's path, of
-2 atan(l2 kappa); a single bend constrains l2 only through its path radius sqrt(1/kappa^2 + l2^2)).
+curvature kappa = tan(phi) / l1, so no tip path can tell them apart. A single bend's tip runs on
+a circle of radius R = sqrt(1/kappa^2 + l2^2) about the centre of B's, heading atan(l2 kappa)
+ahead of B; the trial's free entry angle absorbs that lead, so single bends determine R only,
+and kappa only with l2 assumed. The kink a 180 deg spin puts in the tip's path, of
+2 atan(l2 kappa), separates the two: double bends determine kappa and l2. The fit says which of
+these its data determine (and when points are too few, or the curvature sits at a bound) rather
+than print an estimate as if it were known.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -138,8 +142,8 @@ def planar_tip_path(
 # -- fitting (seed 002, section 3.2: eq. 4 over all trials, two nuisance parameters per trial) --
 @dataclass(frozen=True)
 class SteeringTrial:
-    """Measured tip path of one insertion: points (z, y) in mm; a double bend spun 180 deg at
-    ``spin_depth_mm``."""
+    """Measured tip path of one insertion: points (z, y) in mm, z from the entry point along the
+    insertion axis; a double bend spun 180 deg at ``spin_depth_mm``."""
 
     name: str
     kind: str  # "single" or "double"
@@ -162,10 +166,18 @@ class TrialFit:
 
 @dataclass(frozen=True)
 class BicycleFit:
+    """What the fit found and what the data determine. ``curvature_std_per_mm`` is None when the
+    curvature is not determined (``curvature_determined`` False; the statement says why),
+    ``l2_mm`` / ``l2_std_mm`` are None when l2 is not, and ``tip_path_radius_std_mm`` is None
+    when the radius of the tip's circle is not."""
+
     curvature_per_mm: float
-    curvature_std_per_mm: float
-    l2_mm: float | None  # None when the data do not determine it
+    curvature_std_per_mm: float | None
+    curvature_determined: bool
+    l2_mm: float | None
     l2_std_mm: float | None
+    tip_path_radius_mm: float  # R = sqrt(1/kappa^2 + l2^2), what single bends do determine
+    tip_path_radius_std_mm: float | None
     mse_mm2: float
     trials: list[TrialFit]
     statement: str
@@ -175,7 +187,67 @@ class BicycleFit:
         return 1.0 / self.curvature_per_mm
 
 
-L2_RELATIVE_STD_LIMIT = 0.2  # beyond this the fit does not determine l2
+class SteeringFitError(ValueError):
+    """The trials cannot be fitted as given; the message names the trial and says why."""
+
+
+RELATIVE_STD_LIMIT = 0.2  # a standard deviation beyond this share of the estimate: not determined
+CURVATURE_BOUNDS_PER_MM = (1e-7, 1.0)  # straight within 1e-7 per mm; tighter than a 1 mm radius
+L2_BOUNDS_MM = (0.0, 500.0)
+ENTRY_ANGLE_LIMIT_RAD = math.pi / 3
+# the model path is sampled every 0.5 mm: a 1 m needle is 2000 samples a trial, far beyond
+# seed 002's 250 mm; a deeper "insertion" is a unit slip, and would only cost time and memory
+MAX_INSERTION_MM = 1000.0
+# least_squares differentiates by forward differences, good to about sqrt(eps) of the largest
+# singular value: a direction below that cannot be told from one the residuals do not see at all
+_RCOND = math.sqrt(float(np.finfo(float).eps))
+
+
+def check_trial(trial: SteeringTrial) -> None:
+    """Refuse, with the trial's name and the reason, a trial the model cannot describe."""
+    where = f"trial {trial.name!r}"
+    z, y = np.asarray(trial.z_mm, dtype=float), np.asarray(trial.y_mm, dtype=float)
+    depth, spin = trial.insertion_depth_mm, trial.spin_depth_mm
+    if z.ndim != 1 or z.shape != y.shape:
+        raise SteeringFitError(f"{where}: z and y must pair up, got shapes {z.shape}, {y.shape}")
+    if trial.kind not in ("single", "double"):
+        raise SteeringFitError(f"{where}: kind {trial.kind!r} is neither 'single' nor 'double'")
+    if not (math.isfinite(depth) and depth > 0):
+        raise SteeringFitError(f"{where}: insertion depth {depth} mm is not a positive number")
+    if depth > MAX_INSERTION_MM:
+        raise SteeringFitError(
+            f"{where}: insertion depth {depth:g} mm is beyond the {MAX_INSERTION_MM:g} mm this fit "
+            "models (no needle is that long: are the lengths in mm?)"
+        )
+    if trial.kind == "double" and not (spin is not None and 0 < spin < depth):
+        raise SteeringFitError(
+            f"{where}: a double bend needs a spin depth inside (0, {depth:g}) mm"
+        )
+    if z.size < 3:
+        raise SteeringFitError(f"{where}: {z.size} point(s); a fit needs 3")
+    if not (np.isfinite(z).all() and np.isfinite(y).all()):
+        bad = int(np.sum(~(np.isfinite(z) & np.isfinite(y))))
+        raise SteeringFitError(f"{where}: {bad} point(s) not finite")
+    if z.min() < 0:
+        raise SteeringFitError(
+            f"{where}: {int(np.sum(z < 0))} point(s) at z < 0 (down to {z.min():g} mm); z is "
+            "measured from the entry point, where the tip path begins"
+        )
+    if z.max() > depth:
+        raise SteeringFitError(
+            f"{where}: {int(np.sum(z > depth))} point(s) beyond its insertion depth of {depth:g} mm "
+            f"(up to z = {z.max():g} mm): the tip cannot get further along z than it was inserted"
+        )
+    spread = float(y.max()) - float(y.min())  # Python floats: an overflow is inf, not a warning
+    if spread > depth:
+        raise SteeringFitError(
+            f"{where}: its points span {spread:g} mm in y, more than its insertion depth of "
+            f"{depth:g} mm: a tip path is no longer than the needle inserted"
+        )
+    if np.unique(z).size < 2:
+        raise SteeringFitError(
+            f"{where}: all {z.size} points at z = {z[0]:g} mm; a path needs two or more depths"
+        )
 
 
 def _circle_curvature(z: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> float:
@@ -188,14 +260,19 @@ def _circle_curvature(z: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) ->
 
 def _initial_shape(trial: SteeringTrial) -> tuple[int, float, float, float]:
     """(direction, curvature, entry offset, entry angle) from the part of the path before any
-    spin: a circle for the curvature, a quadratic for the side it curves to and the entry."""
+    spin: a circle for the curvature, a quadratic for the side it curves to and the entry. Points
+    at only two depths give a line and no curvature to start from."""
     z, y = trial.z_mm, trial.y_mm
     mask = np.ones_like(z, dtype=bool) if trial.spin_depth_mm is None else z <= trial.spin_depth_mm
-    if mask.sum() < 3:
+    if np.unique(z[mask]).size < 3:
         mask = np.ones_like(z, dtype=bool)
+    depths = np.unique(z[mask]).size
+    if depths < 3:
+        c1, c0 = np.polyfit(z[mask], y[mask], 1)
+        return 1, 0.0, float(c0), math.atan(float(c1))
     c2, c1, c0 = np.polyfit(z[mask], y[mask], 2)
     direction = 1 if c2 >= 0 else -1
-    curvature = _circle_curvature(z[mask], y[mask]) if mask.sum() >= 4 else abs(2.0 * c2)
+    curvature = _circle_curvature(z[mask], y[mask]) if depths >= 4 else abs(2.0 * c2)
     return direction, float(curvature), float(c0), math.atan(float(c1))
 
 
@@ -216,46 +293,169 @@ def _trial_residuals(
     return np.asarray(trial.y_mm - pred + np.sign(trial.y_mm - pred + 1e-300) * beyond)
 
 
-def fit_bicycle(trials: Sequence[SteeringTrial], l2_guess_mm: float = 10.0) -> BicycleFit:
-    """Fit curvature and l2 over all trials at once, with an entry offset and angle per trial,
-    minimising eq. 4's squared y error. Reports what the data determine (see the module notes)."""
-    if not trials:
-        raise ValueError("no trials to fit")
-    starts = [_initial_shape(t) for t in trials]
-    directions = [s[0] for s in starts]
-    kappa0 = float(np.median([s[1] for s in starts])) or 1e-3
-    x0 = [kappa0, l2_guess_mm]
-    lo, hi = [1e-7, 0.0], [1.0, 500.0]
-    for _, _, y0, psi0 in starts:
-        x0 += [y0, psi0]
-        lo += [-np.inf, -math.pi / 3]
-        hi += [np.inf, math.pi / 3]
+def _grouped_jacobian(
+    residuals: Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]],
+    x: npt.NDArray[np.float64],
+    upper: npt.NDArray[np.float64],
+    rows_per_trial: Sequence[int],
+) -> npt.NDArray[np.float64]:
+    """Forward-difference Jacobian of the stacked residuals in five evaluations however many
+    trials there are: a trial's rows depend only on kappa, l2 and its own entry offset and
+    angle, so every trial's offset (then every trial's angle) can be stepped at once. Steps are
+    sqrt(eps) max(1, |x|), taken backward where a forward step would leave the bounds."""
+    r0 = residuals(x)
+    h = _RCOND * np.maximum(1.0, np.abs(x))
+    h = np.where(x + h > upper, -h, h)
+    ends = np.cumsum(rows_per_trial)
+    starts = ends - np.asarray(rows_per_trial)
+    jac = np.zeros((r0.size, x.size))
+    for group in ([0], [1], range(2, x.size, 2), range(3, x.size, 2)):
+        stepped = x.copy()
+        stepped[list(group)] += h[list(group)]
+        dr = residuals(stepped) - r0
+        for j in group:
+            rows = slice(None) if j < 2 else slice(starts[(j - 2) // 2], ends[(j - 2) // 2])
+            jac[rows, j] = dr[rows] / (stepped[j] - x[j])  # the step as represented
+    return jac
 
-    def residuals(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        return np.concatenate(
-            [
-                _trial_residuals(t, d, x[0], x[1], x[2 + 2 * i], x[3 + 2 * i])
-                for i, (t, d) in enumerate(zip(trials, directions, strict=True))
-            ]
+
+def _combination_std(
+    jac: npt.NDArray[np.float64], sigma2: float, combos: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Standard deviations of linear combinations ``combos @ x`` of the parameters (one per row),
+    sqrt(sigma^2 c^T (J^T J)^+ c), from the SVD of J with its columns scaled to unit norm so the
+    parameters' units do not matter; inf for a combination with a share in a direction the
+    residuals do not see, whose variance is unbounded."""
+    n = jac.shape[1]
+    if not (np.isfinite(jac).all() and math.isfinite(sigma2)):
+        return np.full(combos.shape[0], np.inf)
+    scale = np.linalg.norm(jac, axis=0)
+    scale[scale == 0.0] = 1.0
+    _, sv, vt = np.linalg.svd(jac / scale, full_matrices=True)
+    seen = np.zeros(n, dtype=bool)  # rows of vt beyond the residual count are unseen too
+    if sv.size and sv[0] > 0:
+        seen[: sv.size] = sv > sv[0] * _RCOND
+    c = (combos / scale).T  # c . (scale x) = combos . x
+    size = np.linalg.norm(c, axis=0)
+    blind = np.linalg.norm(vt[~seen] @ c, axis=0) > _RCOND * size
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow means "unbounded" here
+        var = sigma2 * np.sum(((vt[seen] @ c) / sv[seen[: sv.size], None]) ** 2, axis=0)
+        std = np.sqrt(var)
+    std[blind] = np.inf
+    return np.asarray(std)
+
+
+@dataclass(frozen=True, slots=True)
+class _Spread:
+    """What the fit's residuals and Jacobian say about curvature, l2 and the tip path radius."""
+
+    kappa: float
+    l2: float
+    kappa_std: float
+    l2_std: float
+    radius: float  # R = sqrt(1/kappa^2 + l2^2), the radius of the tip's own circle (eq. 2)
+    radius_std: float
+
+
+def _spread(x: npt.NDArray[np.float64], jac: npt.NDArray[np.float64], sigma2: float) -> _Spread:
+    kappa, l2 = float(x[0]), float(x[1])
+    radius = math.hypot(1.0 / kappa, l2)
+    combos = np.zeros((3, x.size))
+    combos[0, 0] = combos[1, 1] = 1.0
+    combos[2, :2] = (-1.0 / (kappa**3 * radius), l2 / radius)  # dR/d(kappa, l2)
+    k_std, l2_std, r_std = (float(v) for v in _combination_std(jac, sigma2, combos))
+    return _Spread(kappa, l2, k_std, l2_std, radius, r_std)
+
+
+def _curvature_problem(
+    fit: _Spread, bound: int, points: int, params: int, trials: Sequence[SteeringTrial]
+) -> str | None:
+    """Why the data do not determine the curvature, or None when they do."""
+    if points < params:
+        return (
+            f"curvature not determined: {points} points for {params} parameters (curvature, l2, "
+            f"and an entry offset and angle for each of {len(trials)} trial(s)), so many "
+            "curvatures pass through every point"
         )
+    if points == params:
+        return (
+            f"curvature not determined: {points} points for as many parameters leave no residual "
+            "to judge the fit or its uncertainty by"
+        )
+    lo, hi = CURVATURE_BOUNDS_PER_MM
+    if bound < 0:
+        return (
+            f"curvature not determined: the fit stopped at its lower bound of {lo:g} per mm, "
+            "so these paths show no bend the model can resolve"
+        )
+    if bound > 0:
+        return (
+            f"curvature not determined: the fit stopped at its upper bound of {hi:g} per mm "
+            f"(a {1.0 / hi:g} mm radius), so these paths bend more tightly than the model allows"
+        )
+    few_depths = all(np.unique(t.z_mm).size < 3 for t in trials)
+    blind = "curvature not determined: the data cannot tell it from the other parameters"
+    if few_depths:
+        return (
+            f"{blind}, as no trial has points at three or more depths (each trial's entry "
+            "offset and angle fit its two depths exactly, whatever the curvature)"
+        )
+    if not any(t.kind == "double" for t in trials):
+        # a single bend's tip runs on a circle of radius R about B's centre; its entry angle
+        # absorbs the lead atan(l2 kappa) of the tip over B, so only R reaches the data
+        radius = (
+            f"R = {fit.radius:.1f} +/- {fit.radius_std:.1f} mm"
+            if math.isfinite(fit.radius_std)
+            else f"R (estimate {fit.radius:.1f} mm, not determined either)"
+        )
+        return (
+            "curvature not determined: single bends alone fix only the tip path's radius "
+            f"sqrt(1/kappa^2 + l2^2), {radius}, and kappa = 1/sqrt(R^2 - l2^2) only together "
+            f"with l2: {1.0 / fit.radius:.6g} per mm at l2 = 0, rising with l2 (the fit settled "
+            f"on l2 = {fit.l2:.1f} mm); double-bend trials determine both"
+        )
+    if not math.isfinite(fit.kappa_std):
+        return f"{blind} (a change of curvature is matched by the entry offsets and angles, or l2)"
+    if fit.kappa_std > RELATIVE_STD_LIMIT * fit.kappa:
+        return (
+            f"curvature not determined: its standard deviation {fit.kappa_std:.3g} per mm is "
+            f"{100.0 * fit.kappa_std / fit.kappa:.0f} % of the estimate"
+        )
+    return None
 
-    x0_arr = np.clip(np.array(x0, dtype=float), np.array(lo) + 1e-12, np.array(hi) - 1e-12)
-    sol = optimize.least_squares(
-        residuals, x0_arr, bounds=(lo, hi), x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12
+
+def _statement(fit: _Spread, problem: str | None, l2_ok: bool, n_double: int) -> str:
+    head = (
+        "phi and l1 are not separately identifiable: the model depends on them only through "
+        "curvature_per_mm = tan(phi)/l1 (seed 002, eq. 1)"
     )
-    r = sol.fun
-    m, n = r.size, sol.x.size
-    dof = max(m - n, 1)
-    sigma2 = float(r @ r) / dof
-    jtj = sol.jac.T @ sol.jac
-    if np.linalg.cond(jtj) > 1e14:  # a direction the data do not see at all
-        std = np.full(n, np.inf)
-        std[0] = math.sqrt(sigma2 / max(jtj[0, 0], 1e-300))
-    else:
-        std = np.sqrt(np.clip(np.diag(sigma2 * np.linalg.inv(jtj)), 0.0, None))
-    kappa, l2 = float(sol.x[0]), float(sol.x[1])
-    n_double = sum(1 for t in trials if t.kind == "double")
-    l2_ok = l2 > 0 and std[1] / l2 < L2_RELATIVE_STD_LIMIT
+    if problem is not None:
+        return (
+            f"{head}, and {problem} (estimate {fit.kappa:.6g} per mm); phi, l1 and l2 are "
+            "therefore not determined either."
+        )
+    example_l1 = math.tan(math.radians(9.96)) / fit.kappa
+    l2_part = (
+        f"l2 = {fit.l2:.1f} +/- {fit.l2_std:.1f} mm is determined, by the kink the 180 deg spin "
+        f"of {n_double} double-bend trial(s) puts in the tip path."
+        if l2_ok
+        else f"l2 is not determined by these data (estimate {fit.l2:.1f} mm, "
+        + (f"+/- {fit.l2_std:.1f} mm" if math.isfinite(fit.l2_std) else "error unbounded")
+        + "): the double-bend trials do not pin it down."
+    )
+    return (
+        f"{head}; every pair on l1_mm = tan(phi)/{fit.kappa:.6g} fits these data equally well "
+        f"(e.g. phi = 9.96 deg with l1 = {example_l1:.1f} mm). {l2_part}"
+    )
+
+
+def _trial_fits(
+    trials: Sequence[SteeringTrial],
+    directions: Sequence[int],
+    centres_mm: Sequence[float],
+    x: npt.NDArray[np.float64],
+    r: npt.NDArray[np.float64],
+) -> list[TrialFit]:
     fits = []
     offset = 0
     for i, (t, d) in enumerate(zip(trials, directions, strict=True)):
@@ -267,40 +467,87 @@ def fit_bicycle(trials: Sequence[SteeringTrial], l2_guess_mm: float = 10.0) -> B
                 t.name,
                 t.kind,
                 d,
-                float(sol.x[2 + 2 * i]),
-                math.degrees(sol.x[3 + 2 * i]),
+                float(x[2 + 2 * i]) + centres_mm[i],
+                math.degrees(x[3 + 2 * i]),
                 float(ri @ ri / k),
                 k,
             )
         )
-    example_l1 = math.tan(math.radians(9.96)) / kappa
-    statement = (
-        "phi and l1 are not separately identifiable: the model depends on them only through "
-        f"curvature_per_mm = tan(phi)/l1 (seed 002, eq. 1); every pair on l1_mm = tan(phi)/{kappa:.6g} "
-        f"fits these data equally well (e.g. phi = 9.96 deg with l1 = {example_l1:.1f} mm). "
+    return fits
+
+
+def fit_bicycle(trials: Sequence[SteeringTrial], l2_guess_mm: float = 10.0) -> BicycleFit:
+    """Fit curvature and l2 over all trials at once, with an entry offset and angle per trial,
+    minimising eq. 4's squared y error. Reports what the data determine (see the module notes);
+    raises ``SteeringFitError`` for trials the model cannot describe."""
+    if not trials:
+        raise SteeringFitError("no trials to fit")
+    for t in trials:
+        check_trial(t)
+    # the entry offset moves a path rigidly in y: fit about each trial's middle, add it back after
+    centres = [
+        float(t.y_mm.min()) + (float(t.y_mm.max()) - float(t.y_mm.min())) / 2 for t in trials
+    ]
+    trials = [replace(t, y_mm=t.y_mm - c) for t, c in zip(trials, centres, strict=True)]
+    starts = [_initial_shape(t) for t in trials]
+    directions = [s[0] for s in starts]
+    kappa0 = float(np.median([s[1] for s in starts])) or 1e-3
+    x0 = [kappa0, l2_guess_mm]
+    lo, hi = (
+        [CURVATURE_BOUNDS_PER_MM[0], L2_BOUNDS_MM[0]],
+        [CURVATURE_BOUNDS_PER_MM[1], L2_BOUNDS_MM[1]],
     )
-    if l2_ok:
-        statement += f"l2 = {l2:.1f} +/- {std[1]:.1f} mm is determined" + (
-            f", by the kink the 180 deg spin of {n_double} double-bend trial(s) puts in the tip path."
-            if n_double
-            else " (weakly: single bends constrain it only through the path radius)."
+    for _, _, y0, psi0 in starts:
+        x0 += [y0, psi0]
+        lo += [-np.inf, -ENTRY_ANGLE_LIMIT_RAD]
+        hi += [np.inf, ENTRY_ANGLE_LIMIT_RAD]
+
+    def residuals(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return np.concatenate(
+            [
+                _trial_residuals(t, d, x[0], x[1], x[2 + 2 * i], x[3 + 2 * i])
+                for i, (t, d) in enumerate(zip(trials, directions, strict=True))
+            ]
         )
-    else:
-        statement += (
-            f"l2 is not determined by these data (estimate {l2:.1f} +/- {std[1]:.1f} mm): "
-            + (
-                "single bends constrain it only through the path radius sqrt(1/kappa^2 + l2^2); "
-                "double-bend trials determine it."
-                if not n_double
-                else "the double-bend trials do not pin it down."
-            )
+
+    def jacobian(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return _grouped_jacobian(residuals, x, np.array(hi), [t.z_mm.size for t in trials])
+
+    x0_arr = np.clip(np.array(x0, dtype=float), np.array(lo) + 1e-12, np.array(hi) - 1e-12)
+    sol = optimize.least_squares(
+        residuals,
+        x0_arr,
+        jac=jacobian,
+        bounds=(lo, hi),
+        x_scale="jac",
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+    )
+    r = np.asarray(sol.fun, dtype=float)
+    if not (np.isfinite(sol.x).all() and np.isfinite(r @ r)):
+        raise SteeringFitError(
+            "the fit found no finite solution: the points lie too far from any tip path"
         )
+    m, n = r.size, sol.x.size
+    spread = _spread(sol.x, np.asarray(sol.jac, dtype=float), float(r @ r) / max(m - n, 1))
+    problem = _curvature_problem(spread, int(sol.active_mask[0]), m, n, trials)
+    l2_ok = (
+        problem is None
+        and sol.active_mask[1] == 0
+        and spread.l2 > 0
+        and spread.l2_std < RELATIVE_STD_LIMIT * spread.l2
+    )
+    radius_ok = m > n and sol.active_mask[0] == 0 and math.isfinite(spread.radius_std)
     return BicycleFit(
-        curvature_per_mm=kappa,
-        curvature_std_per_mm=float(std[0]),
-        l2_mm=l2 if l2_ok else None,
-        l2_std_mm=float(std[1]) if l2_ok else None,
+        curvature_per_mm=spread.kappa,
+        curvature_std_per_mm=spread.kappa_std if problem is None else None,
+        curvature_determined=problem is None,
+        l2_mm=spread.l2 if l2_ok else None,
+        l2_std_mm=spread.l2_std if l2_ok else None,
+        tip_path_radius_mm=spread.radius,
+        tip_path_radius_std_mm=spread.radius_std if radius_ok else None,
         mse_mm2=float(r @ r / m),
-        trials=fits,
-        statement=statement,
+        trials=_trial_fits(trials, directions, centres, sol.x, r),
+        statement=_statement(spread, problem, l2_ok, sum(t.kind == "double" for t in trials)),
     )

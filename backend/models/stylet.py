@@ -35,6 +35,10 @@ Assumptions where the paper is open, each stated once here:
   real solution (for linear U_b' = k theta its discriminant eta^2 L^2 - 4 c_T k is negative). The
   elongation is accounted for where it acts, in the retraction (eq. 18).
 - dU/dtheta is taken by a backward finite difference, as the paper does.
+- The bend is limited by whichever plateau stress (section II-B) is reached first: the tendon's
+  upper plateau; a cutout's back wall at the tube's upper plateau or its cut face at the lower,
+  compressive one (without a lower plateau the tube is taken as strong in compression as in
+  tension); the catheter's outer fibre at its weaker plateau, when its plateaus are given.
 With these, the model needs 24.7 N for the paper's 14.05 deg (measured 23.75 N; at 23.75 N it
 predicts 13.5 deg, the paper's model 14.43 deg), and a total retraction of 4.70 mm at the measured
 23.75 N (measured 4.67 mm; the kinematic term alone, the "previous model", gives 0.21 mm against
@@ -55,6 +59,21 @@ from backend.models import flexure
 from backend.models.section import cut_tube_section
 
 GPA = 1e3  # N/mm^2
+
+
+def _sinc(x: float) -> float:
+    """sin(x) / x, 1 at 0; exact to rounding however small x is (sin x rounds to x below 1e-8)."""
+    return math.sin(x) / x if x != 0.0 else 1.0
+
+
+def arc_offsets_mm(kappa_per_mm: float, arc_length_mm: float) -> tuple[float, float]:
+    """The end of a constant-curvature arc in its own frame, eq. 3's translation:
+    ((cos(ks) - 1) / k, sin(ks) / k), written as (-k s^2/2 sinc^2(ks/2), s sinc(ks)), the same
+    numbers without the cancellation of cos(ks) - 1 near straight nor the rounding of a tiny k s,
+    and well defined at k = 0."""
+    k, s = kappa_per_mm, arc_length_mm
+    half = k * s / 2.0
+    return -k * s * s / 2.0 * _sinc(half) ** 2, s * _sinc(2.0 * half)
 
 
 class UnreachableTargetError(ValueError):
@@ -92,6 +111,11 @@ class StyletDesign:
     base_to_cutouts_mm: float  # a
     cutouts_to_tip_mm: float  # b
     friction_coefficient: float = 0.1
+    # compressive plateau (negative); None: as strong in compression as in tension
+    tube_lower_plateau_stress_mpa: float | None = None
+    # the catheter's plateaus (tension, compression); None: the catheter never limits the bend
+    catheter_plateau_stress_mpa: float | None = None
+    catheter_lower_plateau_stress_mpa: float | None = None
 
     def __post_init__(self) -> None:
         flexure.neutral_axis_mm(
@@ -108,6 +132,13 @@ class StyletDesign:
             raise ValueError("the stylet does not fit inside its catheter")
         if self.base_to_cutouts_mm < 0 or self.cutouts_to_tip_mm < 0:
             raise ValueError("distances a and b must be non-negative")
+        for name in ("tube_lower_plateau_stress_mpa", "catheter_lower_plateau_stress_mpa"):
+            value = getattr(self, name)
+            if value is not None and not value < 0:
+                raise ValueError(f"{name} is a compressive stress: negative, got {value} MPa")
+        upper = self.catheter_plateau_stress_mpa
+        if upper is not None and not upper > 0:
+            raise ValueError(f"catheter_plateau_stress_mpa must be positive, got {upper} MPa")
 
     # -- geometry --------------------------------------------------------------------------
     @property
@@ -156,12 +187,7 @@ class StyletDesign:
         ks = k * s
         t_arc = np.eye(4)
         t_arc[1:3, 1:3] = [[math.cos(ks), -math.sin(ks)], [math.sin(ks), math.cos(ks)]]
-        if abs(ks) > 1e-9:
-            t_arc[1, 3] = (math.cos(ks) - 1.0) / k  # eq. 3
-            t_arc[2, 3] = math.sin(ks) / k
-        else:  # the straight limit, by series
-            t_arc[1, 3] = -k * s * s / 2.0
-            t_arc[2, 3] = s * (1.0 - ks * ks / 6.0)
+        t_arc[1, 3], t_arc[2, 3] = arc_offsets_mm(k, s)  # eq. 3
         t_b = np.eye(4)
         t_b[2, 3] = self.cutouts_to_tip_mm  # eq. 7
         t_p = np.eye(4)
@@ -189,16 +215,12 @@ class StyletDesign:
         s = self.arc_length_mm
 
         def g(k: float) -> float:
-            # eq. 10 divided by kappa, written without the cancellation of cos(ks) - 1 at small kappa
-            if k == 0.0:
-                return big_y
-            return (
-                -2.0 * math.sin(k * s / 2.0) ** 2 / k
-                + big_y * math.cos(k * s)
-                + big_z * math.sin(k * s)
-            )
+            # eq. 10 divided by kappa, its (cos(ks) - 1) / k in the cancellation-free form
+            return arc_offsets_mm(k, s)[0] + big_y * math.cos(k * s) + big_z * math.sin(k * s)
 
         k_max = self.max_kappa_per_mm
+        # g's rounding error: a few ulps of its terms (|(cos(ks) - 1)/k| <= s) and of the target
+        g_tol = 16.0 * np.finfo(float).eps * (s + abs(big_y) + abs(big_z))
         if lateral == 0.0:
             kappa = 0.0
         else:
@@ -207,23 +229,31 @@ class StyletDesign:
             crossing = next(
                 (i for i in range(len(grid) - 1) if values[i] * values[i + 1] <= 0.0), None
             )
-            if crossing is None:
+            if crossing is not None:
+                kappa = float(
+                    optimize.brentq(
+                        g,
+                        grid[crossing],
+                        grid[crossing + 1],
+                        xtol=1e-16,
+                        rtol=4 * np.finfo(float).eps,
+                    )
+                )
+            elif abs(values[-1]) <= g_tol:  # on the workspace's edge, within rounding
+                kappa = k_max
+            else:
                 raise UnreachableTargetError(
                     f"target ({x:g}, {y:g}, {z:g}) mm needs more deflection than the stylet's "
                     f"{math.degrees(self.max_bend_rad):.1f} deg ({self.max_bend_limit})"
                 )
-            kappa = float(
-                optimize.brentq(
-                    g, grid[crossing], grid[crossing + 1], xtol=1e-16, rtol=4 * np.finfo(float).eps
-                )
-            )
         ks = kappa * s
-        if kappa == 0.0:
-            p = big_z - s - self.cutouts_to_tip_mm
-        else:
-            p = (
-                kappa * big_z * math.cos(ks) - math.sin(ks) * (1.0 + kappa * big_y)
-            ) / kappa - self.cutouts_to_tip_mm
+        # eq. 11 (in its corrected form, module notes) with the bracket divided through by kappa
+        p = (
+            big_z * math.cos(ks)
+            - big_y * math.sin(ks)
+            - arc_offsets_mm(kappa, s)[1]
+            - self.cutouts_to_tip_mm
+        )
         if p < -1e-9:
             raise UnreachableTargetError(
                 f"target ({x:g}, {y:g}, {z:g}) mm lies {-p:.2f} mm short of where the deflected "
@@ -312,22 +342,53 @@ class StyletDesign:
             optimize.brentq(lambda t: self.tendon_force_n(t) - force_n, 1e-9, hi, xtol=1e-12)
         )
 
-    @cached_property
-    def _limits(self) -> tuple[float, str]:
-        by_tendon = self.bend_at_force_rad(self.tendon_force_limit_n)
-        # outer fibre of a cutout at its plateau strain
+    def _tube_limit_rad(self) -> tuple[float, str]:
+        """The bend at which a cutout's wall reaches a plateau stress. The tendon pulls the cut
+        shut, so the cut face is compressed (toward the lower plateau) and the back wall
+        stretched (toward the upper one), each at its distance from the centroid."""
         sec = cut_tube_section(
             self.tube_outer_radius_mm, self.tube_inner_radius_mm, self.cutout_depth_mm
         )
-        top = (self.tube_outer_radius_mm - self.cutout_depth_mm) + sec.centroid_offset_mm
-        bottom = self.tube_outer_radius_mm - sec.centroid_offset_mm
-        strain = self.tube_plateau_stress_mpa / (self.tube_youngs_modulus_gpa * GPA)
-        k_c = strain / max(top, bottom)
+        cut_face = (self.tube_outer_radius_mm - self.cutout_depth_mm) + sec.centroid_offset_mm
+        back_wall = self.tube_outer_radius_mm - sec.centroid_offset_mm
+        e = self.tube_youngs_modulus_gpa * GPA
+        upper = self.tube_plateau_stress_mpa
+        lower = self.tube_lower_plateau_stress_mpa
+        squeeze = upper if lower is None else -lower
+        k_stretch, k_squeeze = upper / (e * back_wall), squeeze / (e * cut_face)
+        k_c = min(k_stretch, k_squeeze)
         th_c = k_c * self.cutout_length_mm / (1.0 + self.neutral_axis_mm * k_c)  # eq. 5 inverted
-        by_tube = self.cutout_count * th_c
-        if by_tendon <= by_tube:
-            return by_tendon, f"tendon at its {self.tendon_plateau_stress_mpa:g} MPa plateau stress"
-        return by_tube, f"cutout wall at its {self.tube_plateau_stress_mpa:g} MPa plateau stress"
+        if lower is None:
+            which = f"{upper:g} MPa plateau stress"
+        elif k_stretch <= k_squeeze:
+            which = f"{upper:g} MPa upper plateau stress on its back"
+        else:
+            which = f"{lower:g} MPa lower plateau stress at the cut"
+        return self.cutout_count * th_c, f"cutout wall at its {which}"
+
+    def _catheter_limit_rad(self) -> tuple[float, str]:
+        """The bend at which the catheter's outer fibre reaches its plateau stress, bending with
+        the region's mean curvature (its section is symmetric: the weaker side binds)."""
+        plateaus = [
+            abs(v)
+            for v in (self.catheter_plateau_stress_mpa, self.catheter_lower_plateau_stress_mpa)
+            if v is not None
+        ]
+        if not plateaus:
+            return math.inf, "catheter (no plateau stress given)"
+        stress = min(plateaus)
+        strain = stress / (self.catheter_youngs_modulus_gpa * GPA)
+        kappa = strain / (self.catheter_outer_diameter_mm / 2.0)
+        return kappa * self.arc_length_mm, f"catheter at its {stress:g} MPa plateau stress"
+
+    @cached_property
+    def _limits(self) -> tuple[float, str]:
+        try:
+            by_tendon = self.bend_at_force_rad(self.tendon_force_limit_n)
+        except ValueError:  # the tendon holds more than any bend the force model covers
+            by_tendon = math.inf
+        tendon = (by_tendon, f"tendon at its {self.tendon_plateau_stress_mpa:g} MPa plateau stress")
+        return min((tendon, self._tube_limit_rad(), self._catheter_limit_rad()), key=lambda t: t[0])
 
     @property
     def max_bend_rad(self) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -130,6 +131,100 @@ def test_fit_bicycle_from_csv(tmp_path: Path) -> None:
     assert "not separately identifiable" in data["identifiability"]
     assert len(data["trials"]) == 13
     assert data["mse_mm2"] == pytest.approx(1.0, rel=0.5)
+    assert data["curvature_determined"] is True
+    assert 0.0 < data["curvature_std_per_mm"] < 0.02 * data["curvature_per_mm"]
+    assert data["l2_mm"] == pytest.approx(20.3, abs=3.0)
+
+
+HEADER = "trial,kind,spin_depth_mm,insertion_depth_mm,z_mm,y_mm\n"
+
+
+def fit_json(path: Path, rows: list[str]) -> dict[str, Any]:
+    """Run ``fit bicycle --json`` on a CSV of these rows; it must succeed with valid JSON."""
+    path.write_text(HEADER + "\n".join(rows) + "\n")
+    code, out, err = run("fit", "bicycle", str(path), "--json")
+    assert code == 0, err
+    assert "Traceback" not in out + err
+    data = json.loads(out)  # strict JSON: no NaN or Infinity slipped through
+    assert isinstance(data, dict)
+    return data
+
+
+def test_fit_bicycle_says_when_points_are_too_few(tmp_path: Path) -> None:
+    data = fit_json(
+        tmp_path / "three.csv",
+        ["a,single,,100,10,0.2", "a,single,,100,50,5", "a,single,,100,90,18"],
+    )
+    assert data["curvature_determined"] is False
+    assert data["curvature_std_per_mm"] is None  # not 0.0 as if known exactly
+    assert data["curvature_per_mm"] > 0
+    assert "curvature not determined: 3 points for 4 parameters" in data["identifiability"]
+
+
+def test_fit_bicycle_says_when_the_curvature_sits_at_its_bound(tmp_path: Path) -> None:
+    rows = [f"s{i},single,,200,{z},{0.1 * i}" for i in range(3) for z in range(10, 200, 10)]
+    data = fit_json(tmp_path / "straight.csv", rows)
+    assert data["curvature_determined"] is False
+    assert data["curvature_std_per_mm"] is None
+    assert data["tip_path_radius_std_mm"] is None
+    assert "stopped at its lower bound" in data["identifiability"]
+
+
+def test_fit_bicycle_reports_an_unbounded_std_as_null(tmp_path: Path) -> None:
+    # each trial at two depths only: its entry offset and angle absorb any curvature, so the
+    # fit's Jacobian is singular along it; the JSON says null (and why), never Infinity
+    rows = [
+        f"t{i},double,40,100,{z},{y + i}"
+        for i in range(3)
+        for z, y in ((10, 0.0), (10, 0.3), (60, 4.0), (60, 4.2))
+    ]
+    data = fit_json(tmp_path / "two_depths.csv", rows)
+    assert data["curvature_std_per_mm"] is None
+    assert data["l2_mm"] is None
+    assert data["l2_std_mm"] is None
+    assert "no trial has points at three or more depths" in data["identifiability"]
+    # the same result for a person: no traceback, the statement printed
+    code, out, err = run("fit", "bicycle", str(tmp_path / "two_depths.csv"))
+    assert code == 0, err
+    assert "curvature not determined" in out
+
+
+@pytest.mark.parametrize(
+    ("rows", "fragment"),
+    [
+        (  # the audit's wild.csv
+            [
+                "a,single,,100,-10,1e6",
+                "a,single,,100,-20,-1e6",
+                "a,single,,100,5000,3",
+                "a,single,,100,6000,3",
+            ],
+            "trial 'a': 2 point(s) at z < 0",
+        ),
+        (
+            ["a,single,,100,10,1e6", "a,single,,100,20,-1e6", "a,single,,100,30,3"],
+            "trial 'a': its points span 2e+06 mm in y",
+        ),
+        (
+            ["a,single,,100,10,1", "a,single,,100,50,2", "a,single,,100,6000,3"],
+            "trial 'a': 1 point(s) beyond its insertion depth of 100 mm",
+        ),
+        (
+            ["a,single,,100,10,1", "a,single,,100,10,2", "a,single,,100,10,3"],
+            "trial 'a': all 3 points at z = 10",
+        ),
+    ],
+)
+def test_fit_bicycle_refuses_paths_no_needle_makes(
+    tmp_path: Path, rows: list[str], fragment: str
+) -> None:
+    csv_path = tmp_path / "bad.csv"
+    csv_path.write_text(HEADER + "\n".join(rows) + "\n")
+    code, out, err = run("fit", "bicycle", str(csv_path), "--json")
+    assert code == 2
+    assert f"{csv_path}: {fragment}" in err
+    assert "Traceback" not in out + err
+    assert out == ""
 
 
 def test_fit_bicycle_reports_every_bad_line(tmp_path: Path) -> None:

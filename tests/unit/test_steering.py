@@ -8,6 +8,8 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 import viser.transforms as vtf
+from hypothesis import given
+from hypothesis import strategies as st
 
 from backend.config import (
     DriveTrainConfig,
@@ -16,11 +18,17 @@ from backend.config import (
     TwinConfig,
     load_needle,
 )
-from backend.models.bicycle import BicycleParams, InsertionStep, planar_tip_path, simulate
+from backend.models.bicycle import (
+    BicycleParams,
+    InsertionStep,
+    planar_tip_path,
+    simulate,
+    step_transform,
+)
 from backend.models.notched_needle import NotchedNeedle
 from backend.twin import Twin
 from backend.twin.relay import RemoteWorld, TwinRelay
-from backend.twin.steering import SteeredPath, Steering
+from backend.twin.steering import SteeredPath, Steering, step_matrices
 from hardware import quaternion
 from hardware.clock import SimClock
 from hardware.sim.params import ServoParams
@@ -71,6 +79,25 @@ def steering_frame() -> vtf.SE3:
 
 
 # -- the model ---------------------------------------------------------------------------------
+STEPS = st.lists(
+    st.tuples(st.floats(0.0, 5.0), st.floats(-math.pi, math.pi)), min_size=1, max_size=8
+)  # (insert mm, spin rad) per step, alone or together
+
+
+@given(st.floats(0.0, 0.05), STEPS)
+def test_the_twin_steps_by_the_models_transform(
+    curvature_per_mm: float, steps: list[tuple[float, float]]
+) -> None:
+    """The twin's batched step matrices are seed 002's eq. 3 as ``bicycle.step_transform``
+    computes it, not a copy that could drift from it."""
+    insert_mm, spin_rad = (np.array(v) for v in zip(*steps, strict=True))
+    got = step_matrices(curvature_per_mm, insert_mm, spin_rad)
+    assert got.shape == (len(steps), 4, 4)
+    for matrix, (u1, u2) in zip(got, steps, strict=True):
+        want = step_transform(curvature_per_mm, InsertionStep(insert_mm=u1, spin_rad=u2))
+        np.testing.assert_allclose(matrix, want.as_matrix(), rtol=0.0, atol=1e-12)
+
+
 def test_single_bend_is_the_arc_of_eq1() -> None:
     path = SteeredPath(PARAMS, entry_mm=0.0)
     run_plan(path, [("insert", 100.0)])
