@@ -428,6 +428,13 @@ class FbgShapeEstimatorConfig(_Model):
         description="solve at most this often (samples in between are skipped and "
         "counted); None solves every sample the solver can take",
     )
+    curvature_noise_per_m: float | None = Field(
+        None,
+        gt=0,
+        le=100,
+        description="the interrogator's i.i.d. curvature noise, 1/m: areas weighed by inverse "
+        "variance with their reliability (generalised eq. 11); None: reliability weights alone",
+    )
 
     @model_validator(mode="after")
     def _boundary(self) -> FbgShapeEstimatorConfig:

@@ -5,13 +5,28 @@ Same synthetic measurements for both: the curvatures at the four active areas (1
 for a single layer, a double layer and an S-shape at 125 mm, without and with 0.05 1/m noise.
 For each: median and p90 ms per cold solve (nothing carried over) and per warm solve (a stream
 of fresh noisy samples, each started from the previous solution), the speed ratio, and shape
-agreement: RMSE between the two solvers' shapes and of each against the true shape.
+agreement: RMSE between the two solvers' shapes and of each against the true shape. The noisy
+cases also give this project's RMSE over many draws (mean, p90), fitted with the reliability
+weights alone and with the noise declared (``CurvatureNoise``: the maximum-likelihood weights).
+
+Driving the reference the way its conventions want (read from its source):
+- its double-layer ``z_crit`` is the depth of the layer boundary along the insertion axis (it
+  finds the boundary's arclength where its single-layer shape crosses z = z_crit, on its
+  0.5 mm grid), while our s* is the boundary's arclength: the bench passes the true shape's
+  z(s*) (59.96 mm for s* = 60 mm here; on its grid the same point);
+- for a double layer it turns the shape it returns by 180 deg about the insertion axis after
+  the fit (``get_needle_shape`` multiplies R_init by Rz(pi)), so its points are in a frame
+  turned from the one its curvatures are measured in: the bench turns them back. That turn
+  was the 4.2 mm it was off the truth; in the measurement frame it is 0.025 mm.
+- the S-shape's turn depth ``s_double_bend`` is an arclength, like ours.
 
 The reference package is a bench-only dependency that is not installed by ``make test``:
 ``make bench-deps`` installs it without its declared tensorflow/torch dependencies, which its
 shape-sensing modules never import. Without it this prints only this project's figures.
 
-Usage: python bench/shape.py [--cold N] [--warm N] [--reference-runs N]
+Usage: python bench/shape.py [--quick] [--cold N] [--warm N] [--reference-runs N] [--draws N]
+[--noise-draws N]. ``--quick`` is a check in under a minute (20 cold, 50 warm, one reference
+run and draw per case, 50 noise draws).
 """
 
 from __future__ import annotations
@@ -23,7 +38,15 @@ import warnings
 
 import numpy as np
 
-from backend.models.shape import ActiveArea, ShapeSolver, reference_shape, resample, rmse_mm
+from backend.models.shape import (
+    ActiveArea,
+    CurvatureNoise,
+    ShapeFit,
+    ShapeSolver,
+    reference_shape,
+    resample,
+    rmse_mm,
+)
 
 AA = (10.0, 30.0, 65.0, 100.0)
 WEIGHTS = (0.216, 0.683, 0.075, 0.025)
@@ -40,7 +63,7 @@ NOISE_PER_M = 0.05
 _TRUE_CURVATURES: dict[str, np.ndarray] = {}
 
 
-def measured(model: str, noise_per_m: float, rng: np.random.Generator) -> np.ndarray:
+def measured(model: str, noise_per_m: float, rng: np.random.Generator | None) -> np.ndarray:
     """The true curvatures at the active areas (integrated once per model), plus noise."""
     if model not in _TRUE_CURVATURES:
         w_init, kc, s_star = CASES[model]
@@ -48,10 +71,13 @@ def measured(model: str, noise_per_m: float, rng: np.random.Generator) -> np.nda
         _, om, _ = reference_shape(model, DEPTH, w_init, kc, s_star, s_eval_mm=s_eval)  # type: ignore[arg-type]
         _TRUE_CURVATURES[model] = om[:2]
     k = _TRUE_CURVATURES[model]
-    return k + rng.normal(0.0, noise_per_m * 1e-3, k.shape) if noise_per_m else k
+    if not noise_per_m:
+        return k
+    assert rng is not None
+    return k + rng.normal(0.0, noise_per_m * 1e-3, k.shape)
 
 
-def ours(model: str, k: np.ndarray, solver: ShapeSolver, warm: bool):  # type: ignore[no-untyped-def]
+def ours(model: str, k: np.ndarray, solver: ShapeSolver, warm: bool) -> ShapeFit:
     _, _, s_star = CASES[model]
     areas = [
         ActiveArea(d, (float(k[0, j]), float(k[1, j])), w)
@@ -94,6 +120,8 @@ class Reference:
         )  # marks it calibrated; curvatures are set directly
 
     def solve(self, model: str, k: np.ndarray, start: tuple[tuple[float, ...], np.ndarray] | None):  # type: ignore[no-untyped-def]
+        """Its shape (points in the frame the curvatures are measured in) and its fitted
+        (kappa_c, omega_init), to warm-start the next solve."""
         n, st = self.needle, self.intrinsics.SHAPETYPE
         _, kc, s_star = CASES[model]
         n.current_depth = DEPTH
@@ -101,25 +129,76 @@ class Reference:
         if model == "single":
             n.update_shapetype(st.SINGLEBEND_SINGLELAYER)
         elif model == "double":
-            n.update_shapetype(
-                st.SINGLEBEND_DOUBLELAYER, s_star
-            )  # their z_crit: depth of the boundary
+            n.update_shapetype(st.SINGLEBEND_DOUBLELAYER, boundary_depth_mm(model))
         else:
-            n.update_shapetype(st.DOUBLEBEND_SINGLELAYER, s_star)
+            n.update_shapetype(st.DOUBLEBEND_SINGLELAYER, s_star)  # an arclength, like ours
         kc0, w0 = start if start is not None else ((0.002,) * len(kc), np.array([0.002, 0.0, 0.0]))
         pmat, _ = n.get_needle_shape(*kc0, w0)
-        return pmat, (tuple(n.current_kc), np.asarray(n.current_winit))
+        pts = np.array(pmat, dtype=float)
+        if model == "double":  # undo its 180 deg turn about the insertion axis (module docstring)
+            pts[:, :2] *= -1.0
+        return pts, (tuple(n.current_kc), np.asarray(n.current_winit))
+
+
+_BOUNDARY_DEPTH_MM: dict[str, float] = {}
+
+
+def boundary_depth_mm(model: str) -> float:
+    """Depth along the insertion axis (z) of the true shape at s*: the reference's z_crit."""
+    if model not in _BOUNDARY_DEPTH_MM:
+        w_init, kc, s_star = CASES[model]
+        assert s_star is not None
+        _, _, pts = reference_shape(model, DEPTH, w_init, kc, s_star, s_eval_mm=np.array([s_star]))  # type: ignore[arg-type]
+        _BOUNDARY_DEPTH_MM[model] = float(pts[0, 2])
+    return _BOUNDARY_DEPTH_MM[model]
+
+
+def noisy_rmse(model: str, truth: np.ndarray, s_grid: np.ndarray, draws: int) -> dict[str, object]:
+    """This project's shape RMSE over many noise draws (acceptance 2 of issue 4), with the
+    reliability weights alone and with the noise declared to the solver."""
+    out: dict[str, object] = {}
+    for name, noise in (
+        ("reliability_weights", None),
+        ("noise_declared", CurvatureNoise(NOISE_PER_M * 1e-3)),
+    ):
+        rng = np.random.default_rng(23)
+        e = []
+        for _ in range(draws):
+            f = ours(model, measured(model, NOISE_PER_M, rng), ShapeSolver(noise=noise), warm=False)
+            e.append(rmse_mm(resample(f.s_mm, f.points_mm, s_grid), truth))  # type: ignore[arg-type]
+        out[name] = {
+            "mean": round(float(np.mean(e)), 4),
+            "p90": round(float(np.percentile(e, 90)), 4),
+            "n": draws,
+        }
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cold", type=int, default=200)
-    ap.add_argument("--warm", type=int, default=500)
-    ap.add_argument("--reference-runs", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="small counts: a check in under a minute")
+    ap.add_argument("--cold", type=int, default=None, help="cold solves timed (200; quick 20)")
+    ap.add_argument("--warm", type=int, default=None, help="warm solves timed (500; quick 50)")
     ap.add_argument(
-        "--draws", type=int, default=5, help="noise draws the noisy agreement is averaged over"
+        "--reference-runs", type=int, default=None, help="reference solves timed (3; quick 1)"
+    )
+    ap.add_argument(
+        "--draws", type=int, default=None, help="noise draws for the agreement (5; quick 1)"
+    )
+    ap.add_argument(
+        "--noise-draws", type=int, default=None, help="draws for our noisy RMSE (200; quick 50)"
     )
     args = ap.parse_args()
+    quick = args.quick
+
+    def count(value: int | None, full: int, small: int) -> int:
+        return value if value is not None else (small if quick else full)
+
+    n_cold, n_warm = count(args.cold, 200, 20), count(args.warm, 500, 50)
+    n_ref, n_draws = count(args.reference_runs, 3, 1), count(args.draws, 5, 1)
+    n_noise = count(args.noise_draws, 200, 50)
+    if min(n_cold, n_warm, n_ref, n_draws, n_noise) < 1:
+        ap.error("every count must be at least 1")
     warnings.filterwarnings("ignore")
     try:
         ref: Reference | None = Reference()
@@ -128,22 +207,30 @@ def main() -> None:
         ref, ref_error = None, f"needle-shape-sensing not installed ({exc}); run make bench-deps"
 
     s_grid = np.linspace(0.0, DEPTH, 251)
-    out: dict[str, object] = {"benchmark": "shape", "insertion_depth_mm": DEPTH, "cases": {}}
+    out: dict[str, object] = {
+        "benchmark": "shape",
+        "insertion_depth_mm": DEPTH,
+        "quick": quick,
+        "cases": {},
+    }
     for model, (w_init, kc, s_star) in CASES.items():
         _, _, truth = reference_shape(model, DEPTH, w_init, kc, s_star, s_eval_mm=s_grid)  # type: ignore[arg-type]
+        if ref is not None:
+            # the first call compiles its numba kernels: not timed
+            ref.solve(model, measured(model, 0.0, None), None)
         for noise in (0.0, NOISE_PER_M):
             rng = np.random.default_rng(7)
             k = measured(model, noise, rng)
             solver = ShapeSolver()
             cold_ms = []
-            for _ in range(args.cold):
+            for _ in range(n_cold):
                 solver.reset()
                 t0 = time.perf_counter()
                 fit = ours(model, k, solver, warm=False)
                 cold_ms.append((time.perf_counter() - t0) * 1e3)
             ours_pts = resample(fit.s_mm, fit.points_mm, s_grid)  # type: ignore[arg-type]
             warm_ms = []
-            stream = [measured(model, noise, rng) for _ in range(args.warm)]  # a stream of samples
+            stream = [measured(model, noise, rng) for _ in range(n_warm)]  # a stream of samples
             for kk in stream:
                 t0 = time.perf_counter()
                 ours(model, kk, solver, warm=True)
@@ -153,27 +240,30 @@ def main() -> None:
                 "ours_warm_ms": pct(warm_ms),
                 "ours_vs_truth_rmse_mm": round(rmse_mm(ours_pts, truth), 5),
             }
+            if noise:
+                row["ours_noisy_rmse_mm"] = noisy_rmse(model, truth, s_grid, n_noise)
             if ref is not None:
-                ref.solve(model, k, None)  # first call compiles its numba kernels: not timed
                 r_cold, r_warm = [], []
-                for _ in range(args.reference_runs):
+                for _ in range(n_ref):
                     t0 = time.perf_counter()
-                    _, start = ref.solve(model, k, None)
+                    ref_pts, start = ref.solve(model, k, None)
                     r_cold.append((time.perf_counter() - t0) * 1e3)
-                for _ in range(args.reference_runs):
+                warm_start = start
+                for _ in range(n_ref):
                     kk = measured(model, noise, rng) if noise else k
                     t0 = time.perf_counter()
-                    _, start = ref.solve(model, kk, start)
+                    _, warm_start = ref.solve(model, kk, warm_start)
                     r_warm.append((time.perf_counter() - t0) * 1e3)
-                # agreement: the same draws for both solvers (one draw when there is no noise)
-                e_ours, e_ref, e_both = [], [], []
+                # agreement on the same measurements for both solvers: the timed one first (its
+                # reference shape is at hand), then fresh draws
                 draw_rng = np.random.default_rng(11)
-                for _ in range(args.draws if noise else 1):
-                    kk = measured(model, noise, draw_rng) if noise else k
+                draws = [k] + [measured(model, noise, draw_rng) for _ in range(n_draws - 1)]
+                e_ours, e_ref, e_both = [], [], []
+                for j, kk in enumerate(draws if noise else [k]):
                     f = ours(model, kk, ShapeSolver(), warm=False)
                     o = resample(f.s_mm, f.points_mm, s_grid)  # type: ignore[arg-type]
-                    pm, _ = ref.solve(model, kk, None)
-                    r = resample(np.linspace(0.0, DEPTH, len(pm)), np.asarray(pm), s_grid)
+                    pm = ref_pts if j == 0 else ref.solve(model, kk, None)[0]
+                    r = resample(np.linspace(0.0, DEPTH, len(pm)), pm, s_grid)
                     e_ours.append(rmse_mm(o, truth))
                     e_ref.append(rmse_mm(r, truth))
                     e_both.append(rmse_mm(o, r))

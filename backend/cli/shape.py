@@ -12,8 +12,14 @@ import typer
 from pydantic import ValidationError
 
 from backend.cli.common import fail
-from backend.estimation.shape_request import ShapeSolveRequest, areas_of, load_fbg_needle, solve
-from backend.models.shape import ShapeInputError, ShapeSolver
+from backend.estimation.shape_request import (
+    ShapeSolveRequest,
+    areas_of,
+    load_fbg_needle,
+    solve,
+    solver_for,
+)
+from backend.models.shape import ShapeInputError
 from backend.settings import find_project_file
 
 app = typer.Typer(no_args_is_help=True, help="FBG needle shape (seed 001).")
@@ -43,7 +49,7 @@ def solve_cmd(
         if repeat:
             needle = load_fbg_needle(needles, req.needle) if req.needle else None
             areas = areas_of(req, needle)
-            solver = ShapeSolver(poisson_ratio=needle.poisson_ratio if needle else 0.33)
+            solver = solver_for(req, needle)
             times = []
             for _ in range(repeat):
                 solver.reset()

@@ -84,6 +84,7 @@ class FbgShapeEstimator:
             "distances_mm": list(self.needle.distances_from_tip_mm),
             "weights": list(self.needle.weights),
             "poisson_ratio": self.needle.poisson_ratio,
+            "curvature_noise_per_m": c.curvature_noise_per_m,
             "reference_nm": self._reference,
             "calibration": self._calibration,
         }

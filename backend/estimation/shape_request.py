@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from backend.config import ConfigError, FbgNeedleConfig, load_needle
 from backend.models import fbg
-from backend.models.shape import ActiveArea, ShapeInputError, ShapeSolver
+from backend.models.shape import ActiveArea, CurvatureNoise, ShapeInputError, ShapeSolver
 
 NEEDLE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -78,6 +78,15 @@ class ShapeSolveRequest(BaseModel):
     active_areas: list[AreaIn] | None = Field(None, min_length=1, max_length=64)
     wavelengths_nm: list[list[float]] | None = Field(
         None, description="channels x active areas, with the needle's reference and calibration"
+    )
+    curvature_noise_per_m: float | None = Field(
+        None,
+        gt=0,
+        le=100,
+        allow_inf_nan=False,
+        description="i.i.d. noise of each curvature component, 1/m: the active areas are then "
+        "weighed by inverse variance with their reliability (generalised eq. 11); None: by "
+        "reliability weights alone",
     )
 
     @model_validator(mode="after")
@@ -181,13 +190,23 @@ def areas_of(req: ShapeSolveRequest, needle: FbgNeedleConfig | None) -> list[Act
     ]
 
 
+def solver_for(req: ShapeSolveRequest, needle: FbgNeedleConfig | None) -> ShapeSolver:
+    """The solver a request asks for: the needle's Poisson ratio, and its declared noise."""
+    noise = (
+        None
+        if req.curvature_noise_per_m is None
+        else CurvatureNoise(req.curvature_noise_per_m * 1e-3)
+    )
+    return ShapeSolver(poisson_ratio=needle.poisson_ratio if needle else 0.33, noise=noise)
+
+
 def solve(
     req: ShapeSolveRequest, needles_dir: Path, solver: ShapeSolver | None = None
 ) -> ShapeSolveResponse:
     """Raises ``ShapeInputError`` with the reason when the request cannot be solved."""
     needle = load_fbg_needle(needles_dir, req.needle) if req.needle is not None else None
     areas = areas_of(req, needle)
-    solver = solver or ShapeSolver(poisson_ratio=needle.poisson_ratio if needle else 0.33)
+    solver = solver or solver_for(req, needle)
     t0 = time.perf_counter()
     fit = solver.solve(req.model, req.insertion_depth_mm, areas, req.s_star_mm)
     solve_ms = (time.perf_counter() - t0) * 1e3

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from backend.models import fbg
-from backend.models.shape import ActiveArea, ShapeInputError, ShapeSolver, resample
+from backend.models.shape import ActiveArea, CurvatureNoise, ShapeInputError, ShapeSolver, resample
 
 POINT_SPACING_MM = 2.5  # what goes to the bus and the view; the solver's grid is finer
 RESULT_GROUP = 5  # results per message
@@ -77,11 +77,15 @@ def solve_request(
 
 def worker_main(conn: Connection, spec: dict[str, Any]) -> None:
     """Entry point of the worker process. ``spec``: model, insertion_depth_mm, s_star_mm,
-    distances_mm, weights, poisson_ratio."""
+    distances_mm, weights, poisson_ratio, curvature_noise_per_m (None: reliability weights)."""
     # the solver takes what CPU is left: it must never starve the web side or the emulators
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)
-    solver = ShapeSolver(poisson_ratio=spec["poisson_ratio"])
+    noise_per_m = spec.get("curvature_noise_per_m")
+    solver = ShapeSolver(
+        poisson_ratio=spec["poisson_ratio"],
+        noise=None if noise_per_m is None else CurvatureNoise(noise_per_m * 1e-3),
+    )
     try:
         while True:
             try:

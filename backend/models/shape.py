@@ -22,12 +22,42 @@ iteration over the whole grid at once (vectorised; it contracts fast because L |
 The rotation is advanced with the midpoint curvature, R_{i+1} = R_i exp(h w_{i+1/2}), not the
 previous point's.
 
-The fit (eq. 11) weighs each active area by its reliability weight and solves for
-eta = (w1(0), w2(0), kappa_c...) by Gauss-Newton with exact Jacobians (complex-step, through the
-same Picard iteration), started from the closed-form linearisation w1(s) = w1(0) + k0(s) - k0(0),
-w2 = w2(0) (for a single layer, w1(0) + kappa_c ((1 - s/L)^2 - 1)). Torsion w3(0) is held at zero:
-it reaches the measured curvatures only through second-order coupling, four active areas
-cannot determine it, and the guide holds the needle's base against twist.
+The fit (eq. 11) solves for eta = (w1(0), w2(0), kappa_c...) by Gauss-Newton with exact
+Jacobians (complex-step, through the same Picard iteration), started from the closed-form
+linearisation w1(s) = w1(0) + k0(s) - k0(0), w2 = w2(0) (for a single layer,
+w1(0) + kappa_c ((1 - s/L)^2 - 1)).
+
+What eq. 11 weighs each active area by, and why. The paper prints eq. 11 unweighted; its
+reliability weights (section III-B, Table I) are fitted so that the weighted mean of the areas'
+readings best reproduces the jig shapes, which for independent per-area errors is the
+inverse-variance (best linear unbiased) combination: a reliability weight is a *relative*
+precision of the area's calibration, up to a common scale. The fit is therefore a generalised
+least squares, eq. 11 with each area's residual divided by the standard deviation of its error:
+
+    C(eta) = sum_j |w_j^m - w(s_j)|^2 / (sigma_n^2 + sigma_c^2 / (m r_j))
+
+with sigma_n the i.i.d. measurement noise of every curvature component, r_j the reliability
+weights (normalised over the m areas given) and sigma_c the calibration error of an area of
+average reliability (r_j = 1/m). That is the maximum-likelihood fit for Gaussian errors, and
+its two limits are the two costs in use: sigma_n -> 0 weighs by the reliability weights (the
+reference package multiplies each residual by r_j, so it weighs by r_j^2); sigma_c -> 0 gives
+eq. 11 exactly as printed (equal weights: the Gauss-Markov optimum for i.i.d. noise, whose
+shape error is the Cramer-Rao floor). Without a ``CurvatureNoise`` the solver keeps the
+reliability weights. With 0.05 1/m i.i.d. noise on the test needle (125 mm, weights
+0.216/0.683/0.075/0.025) the linearised covariance puts the mean shape RMSE at
+0.188/0.202/0.187 mm (single/double/S) for the reliability weights and 0.148/0.183/0.143 mm
+for inverse-variance ones; the p90 cannot go below 0.26/0.33/0.24 mm for any (linearised)
+unbiased fit of four active areas at that noise.
+
+No prior on eta. A zero-mean Gaussian prior of sd 2 1/m per parameter (weak: the curvatures are
+a few 1/m) lowers the noisy mean RMSE by at most 0.025 mm but biases the noise-free shape by
+0.013-0.09 mm, past the 0.01 mm the model achieves; one that does help (sd 0.1-0.2 1/m) biases
+it by 0.8-2.6 mm.
+
+Torsion w3(0) is held at zero (a constraint, not a regularisation): it reaches the measured
+curvatures only through second-order coupling (mu2' = mu3 (k0 - nu mu1)), freeing it raises
+the fit's condition number up to twelve-fold and the mean noisy RMSE by 0.035-0.085 mm, and
+the guide holds the needle's base against twist.
 """
 
 from __future__ import annotations
@@ -203,6 +233,34 @@ class ActiveArea:
 
 
 @dataclass(frozen=True)
+class CurvatureNoise:
+    """What the measured curvatures' errors are, for the generalised eq. 11 (module docstring).
+
+    ``measurement_std_per_mm``: i.i.d. noise on every curvature component (the interrogator's
+    peak noise through the calibration matrices), 1/mm. ``calibration_std_per_mm``: the
+    calibration error of an area of average reliability (the calibration report's validation
+    error), 1/mm; the reliability weights spread it over the areas."""
+
+    measurement_std_per_mm: float
+    calibration_std_per_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        sn, sc = self.measurement_std_per_mm, self.calibration_std_per_mm
+        if not (math.isfinite(sn) and math.isfinite(sc) and sn >= 0 and sc >= 0 and sn + sc > 0):
+            raise ShapeInputError(
+                f"curvature noise needs finite standard deviations >= 0, not both 0 "
+                f"(got measurement {sn}, calibration {sc} 1/mm)"
+            )
+
+    def fit_weights(self, reliability: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Inverse variances 1 / (sigma_n^2 + sigma_c^2 / (m r_j)) of each area's curvature
+        error, r normalised over the m areas given; in 1/(1/mm)^2 (the cost is then chi-square)."""
+        r = reliability / reliability.sum()
+        var = self.measurement_std_per_mm**2 + self.calibration_std_per_mm**2 / (r.size * r)
+        return np.asarray(1.0 / var)
+
+
+@dataclass(frozen=True)
 class ShapeFit:
     model: ShapeModel
     insertion_depth_mm: float
@@ -252,10 +310,13 @@ class ShapeFit:
 @dataclass
 class ShapeSolver:
     """Fits eq. 11 for one needle. Keeps the last solution so that a stream of samples of the
-    same insertion warm-starts from it (``warm=True``)."""
+    same insertion warm-starts from it (``warm=True``). With ``noise`` the areas are weighed by
+    the inverse variance of their error (the maximum-likelihood fit, module docstring), without
+    it by their reliability weights."""
 
     poisson_ratio: float = 0.33
     grid_step_mm: float = GRID_STEP_MM
+    noise: CurvatureNoise | None = None
     # (key, eta, mu, Jacobian, model curvature at the sensors) of the last solve, for warm starts
     _last: (
         tuple[
@@ -301,20 +362,24 @@ class ShapeSolver:
                 f"{len(used)} active area(s) inside the tissue at {length:g} mm give "
                 f"{2 * len(used)} curvatures; the {model} model has {2 + n_kc} unknowns"
             )
-        for a in used:
-            if not (
-                math.isfinite(a.curvature_per_mm[0])
-                and math.isfinite(a.curvature_per_mm[1])
-                and a.weight > 0
-            ):
+        for a, ins in zip(areas, inserted, strict=True):
+            if not (math.isfinite(a.weight) and a.weight > 0):
                 raise ShapeInputError(
-                    f"active area at {a.distance_from_tip_mm} mm has a non-finite curvature or weight <= 0"
+                    f"active area at {a.distance_from_tip_mm} mm has weight {a.weight}: "
+                    "a reliability weight is finite and > 0"
+                )
+            if ins and not all(math.isfinite(k) for k in a.curvature_per_mm):
+                raise ShapeInputError(
+                    f"active area at {a.distance_from_tip_mm} mm has a non-finite curvature "
+                    f"{a.curvature_per_mm}"
                 )
         s_sens = np.array([length - a.distance_from_tip_mm for a in used])
         grid = Grid.build(length, s_sens, s_star_mm, self.grid_step_mm)
         phi = intrinsic_basis(model, grid.s_mm, grid.side, length, s_star_mm)  # (points, n_kc)
         meas = np.array([a.curvature_per_mm for a in used]).T  # (2, areas)
-        sqrt_w = np.sqrt(np.array([a.weight for a in used]))
+        reliability = np.array([a.weight for a in areas])
+        fit_w = reliability if self.noise is None else self.noise.fit_weights(reliability)
+        sqrt_w = np.sqrt(fit_w[np.array(inserted, dtype=bool)])
         nu = self.poisson_ratio
 
         key: tuple[object, ...] = (

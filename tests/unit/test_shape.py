@@ -11,6 +11,7 @@ import pytest
 from backend.models import fbg
 from backend.models.shape import (
     ActiveArea,
+    CurvatureNoise,
     Grid,
     ShapeInputError,
     ShapeSolver,
@@ -64,28 +65,84 @@ def test_noise_free_shape_within_0_01_mm(model, w_init, kc, s_star, depth) -> No
     assert fit.omega_init_per_mm[:2] == pytest.approx(w_init[:2], rel=1e-4, abs=1e-9)
 
 
+NOISE_PER_MM = 5e-5  # 0.05 1/m, acceptance 2 of issue 4
+NOISY_DRAWS = 200
+# the linearised Cramer-Rao p90 of the shape RMSE at that noise (backend/models/shape.py): no
+# unbiased fit of four active areas does better, so this is what "RMSE <= 0.2 mm" can mean
+# per draw; the acceptance figure is the expected (mean) RMSE
+P90_FLOOR_MM = {"single": 0.256, "double": 0.325, "s": 0.244}
+
+
 @pytest.mark.parametrize(("model", "w_init", "kc", "s_star"), CASES)
 def test_noisy_curvatures_within_0_2_mm(model, w_init, kc, s_star) -> None:  # type: ignore[no-untyped-def]
-    """0.05 1/m (5e-5 1/mm) independent noise on every curvature, equal weights (the maximum-
-    likelihood choice for independent noise; the reliability weights model calibration error):
-    the mean RMSE over 40 draws stays under 0.2 mm."""
-    solver = ShapeSolver()
+    """Acceptance 2, read as: 0.05 1/m i.i.d. noise on every curvature, the needle's own
+    reliability weights (0.216/0.683/0.075/0.025) in the request and the noise declared to the
+    solver; over 200 draws the mean shape RMSE is <= 0.2 mm and the p90 within 10 % of the
+    Cramer-Rao floor. The same draws fitted with the reliability weights alone (the cost the
+    reference package minimises) come out worse on both counts."""
+    ml = ShapeSolver(noise=CurvatureNoise(NOISE_PER_MM))
+    reliability_only = ShapeSolver()
     s, true_pts = truth(model, 125.0, w_init, kc, s_star)
-    errors = []
-    for seed in range(40):
-        areas = measurements(
-            model,
-            125.0,
-            w_init,
-            kc,
-            s_star,
-            weights=(0.25,) * 4,
-            noise=5e-5,
-            rng=np.random.default_rng(seed),
-        )
-        fit = solver.solve(model, 125.0, areas, s_star)
-        errors.append(rmse_mm(resample(fit.s_mm, fit.points_mm, s), true_pts))  # type: ignore[arg-type]
-    assert np.mean(errors) <= 0.2
+    exact = measurements(model, 125.0, w_init, kc, s_star)
+    rng = np.random.default_rng(20240)
+    errors: dict[str, list[float]] = {"ml": [], "reliability": []}
+    for _ in range(NOISY_DRAWS):
+        areas = []
+        for a in exact:
+            k1, k2 = np.add(a.curvature_per_mm, rng.normal(0.0, NOISE_PER_MM, 2)).tolist()
+            areas.append(ActiveArea(a.distance_from_tip_mm, (k1, k2), a.weight))
+        for name, solver in (("ml", ml), ("reliability", reliability_only)):
+            fit = solver.solve(model, 125.0, areas, s_star)
+            assert fit.points_mm is not None
+            errors[name].append(rmse_mm(resample(fit.s_mm, fit.points_mm, s), true_pts))
+    mean_ml, p90_ml = float(np.mean(errors["ml"])), float(np.percentile(errors["ml"], 90))
+    assert mean_ml <= 0.2, f"{model}: mean RMSE {mean_ml:.3f} mm over {NOISY_DRAWS} draws"
+    assert p90_ml <= 1.1 * P90_FLOOR_MM[model], f"{model}: p90 RMSE {p90_ml:.3f} mm"
+    assert mean_ml < np.mean(errors["reliability"])
+    assert p90_ml < np.percentile(errors["reliability"], 90)
+
+
+def test_noise_model_limits_are_the_two_classic_costs() -> None:
+    """sigma_c = 0 weighs every area alike (eq. 11 as printed); sigma_n = 0 weighs by the
+    reliability weights, so the fit equals the solver's no-noise-model fit."""
+    r = np.array(PAPER_WEIGHTS)
+    assert CurvatureNoise(NOISE_PER_MM).fit_weights(r) == pytest.approx(
+        np.full(4, NOISE_PER_MM**-2)
+    )
+    w = CurvatureNoise(0.0, 1e-4).fit_weights(r)
+    assert w / w.sum() == pytest.approx(r / r.sum())
+    mixed = CurvatureNoise(NOISE_PER_MM, NOISE_PER_MM).fit_weights(r)
+    assert np.all(np.diff(mixed[np.argsort(r)]) > 0)  # more reliable, more weight ...
+    assert mixed.max() / mixed.min() < r.max() / r.min()  # ... but less spread than r
+    _, w_init, kc, s_star = CASES[1]
+    areas = measurements(
+        "double", 125.0, w_init, kc, s_star, rng=np.random.default_rng(1), noise=5e-5
+    )
+    by_reliability = ShapeSolver().solve("double", 125.0, areas, s_star)
+    by_calibration = ShapeSolver(noise=CurvatureNoise(0.0, 1e-4)).solve(
+        "double", 125.0, areas, s_star
+    )
+    assert by_calibration.eta == pytest.approx(by_reliability.eta, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        ((-1e-5, 0.0), "finite standard deviations >= 0"),
+        ((0.0, 0.0), "not both 0"),
+        ((math.nan, 1e-5), "finite standard deviations"),
+    ],
+)
+def test_bad_noise_model_says_why(args: tuple[float, float], fragment: str) -> None:
+    with pytest.raises(ShapeInputError, match=re_escape(fragment)):
+        CurvatureNoise(*args)
+
+
+def test_a_zero_reliability_weight_is_refused() -> None:
+    areas = [ActiveArea(d, (0.001, 0.0), 0.25) for d in AA]
+    areas[3] = ActiveArea(100.0, (0.001, 0.0), 0.0)
+    with pytest.raises(ShapeInputError, match="reliability weight is finite and > 0"):
+        ShapeSolver().solve("single", 125.0, areas)
 
 
 def test_warm_start_gives_the_cold_answer() -> None:
