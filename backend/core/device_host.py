@@ -18,6 +18,7 @@ import logging
 import math
 import multiprocessing as mp
 import os
+import socket
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -35,6 +36,12 @@ from hardware.samples import FbgSample, Quality, Sample
 log = logging.getLogger(__name__)
 
 BATCH_S = 0.005
+# A frame source's message is a whole image (300 kB at 640 x 480): with the default socket
+# buffer (~200 kB) the host's send stops half-way until the core has read the first part, and the
+# core, woken by the first bytes, waits inside recv() for a process at normal priority to write
+# the rest: 0.5-1 ms on the loop thread, 30 times a second. With room for several messages the
+# send completes at once and the core's receive never waits.
+SOCKET_BUFFER_BYTES = 4 * 1024 * 1024
 MAX_PENDING_ERRORS = 16
 CONNECT_TIMEOUT_S = 30.0
 
@@ -81,9 +88,21 @@ def _unpack(msg: tuple[Any, ...]) -> list[Sample]:
     return out
 
 
+def widen_buffers(conn: Connection) -> None:
+    """Room for a few whole messages in the pipe's socket (see SOCKET_BUFFER_BYTES); the
+    kernel caps it at net.core.wmem_max / rmem_max, and a refusal leaves the default."""
+    try:
+        with socket.socket(fileno=os.dup(conn.fileno())) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
+    except OSError as exc:
+        log.debug("socket buffers left at their default: %s", exc)
+
+
 def host_main(
     conn: Connection, backend: str, device: str, params_json: str, parent_pid: int
 ) -> None:
+    widen_buffers(conn)
     registry = builtin_registry()
     spec = registry.get(backend)
     dev = None
@@ -148,6 +167,7 @@ class IsolatedDevice:
         )
         self._proc.start()
         there.close()
+        widen_buffers(here)
         self._conn = here
         if not here.poll(CONNECT_TIMEOUT_S):
             self.close()
