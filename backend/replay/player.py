@@ -299,6 +299,11 @@ class ReplayLoop:
         self.achieved_rate = 0.0
         self._rate_window: tuple[float, float] | None = None
 
+    def time_left_s(self) -> float:
+        """As ``LoopRunner.time_left_s``: a replay has no control deadline to protect, so the
+        telemetry never waits for a tick with more room."""
+        return math.inf
+
     @staticmethod
     def _check_rate(rate: float) -> float:
         if not (rate >= MIN_RATE):  # NaN too
