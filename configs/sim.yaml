@@ -58,14 +58,15 @@ devices:
       angle_noise_deg: 0.7
   # the real capture driver (cv2.VideoCapture) reading the emulated scanner's screen, both in
   # processes of their own: rendering a frame on the loop's thread cost it 1-2 ms, 30 times a
-  # second, and most of its overruns
+  # second, and most of its overruns. The screen at 30 fps, the B-mode image refreshed at 20 Hz
+  # (as sim-us.yaml): the driver drops the repeats.
   - name: ultrasound
     kind: frame_source
     backend: ultrasound
     params: {}
     emulator:
       backend: ultrasound-emulator
-      params: {fps: 30, bmode_fps: 30, plane_z_mm: 118.0}
+      params: {fps: 30, bmode_fps: 20, plane_z_mm: 118.0}
   - name: fbg
     kind: fbg_interrogator
     # the real si155 driver, talking TCP to an emulated si155 on loopback

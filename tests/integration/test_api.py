@@ -44,7 +44,8 @@ def test_every_device_is_connected_with_its_rate(api: httpx.Client) -> None:
     rows = {d["name"]: d for d in api.get("/api/devices").json()}
     assert set(rows) == {"motor_pos", "motor_neg", "em", "ultrasound", "fbg", "mri"}
     assert all(d["connected"] for d in rows.values())
-    expected = {"em": 100, "ultrasound": 30, "fbg": 1000, "mri": 15, "motor_pos": 500}
+    # ultrasound: the scanner's 20 Hz B-mode frames, the display's repeats dropped
+    expected = {"em": 100, "ultrasound": 20, "fbg": 1000, "mri": 15, "motor_pos": 500}
     for name, rate in expected.items():
         assert rows[name]["rate_hz"] == pytest.approx(rate, rel=0.25), name
 
