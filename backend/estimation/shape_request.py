@@ -192,12 +192,10 @@ def areas_of(req: ShapeSolveRequest, needle: FbgNeedleConfig | None) -> list[Act
 
 def solver_for(req: ShapeSolveRequest, needle: FbgNeedleConfig | None) -> ShapeSolver:
     """The solver a request asks for: the needle's Poisson ratio, and its declared noise."""
-    noise = (
-        None
-        if req.curvature_noise_per_m is None
-        else CurvatureNoise(req.curvature_noise_per_m * 1e-3)
+    return ShapeSolver(
+        poisson_ratio=needle.poisson_ratio if needle else 0.33,
+        noise=CurvatureNoise.declared(req.curvature_noise_per_m),
     )
-    return ShapeSolver(poisson_ratio=needle.poisson_ratio if needle else 0.33, noise=noise)
 
 
 def solve(

@@ -81,10 +81,9 @@ def worker_main(conn: Connection, spec: dict[str, Any]) -> None:
     # the solver takes what CPU is left: it must never starve the web side or the emulators
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)
-    noise_per_m = spec.get("curvature_noise_per_m")
     solver = ShapeSolver(
         poisson_ratio=spec["poisson_ratio"],
-        noise=None if noise_per_m is None else CurvatureNoise(noise_per_m * 1e-3),
+        noise=CurvatureNoise.declared(spec.get("curvature_noise_per_m")),
     )
     try:
         while True:

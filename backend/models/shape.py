@@ -252,6 +252,13 @@ class CurvatureNoise:
                 f"(got measurement {sn}, calibration {sc} 1/mm)"
             )
 
+    @staticmethod
+    def declared(measurement_std_per_m: float | None) -> CurvatureNoise | None:
+        """The noise a bench file or request declares, in 1/m (None: none declared)."""
+        if measurement_std_per_m is None:
+            return None
+        return CurvatureNoise(measurement_std_per_m * 1e-3)
+
     def fit_weights(self, reliability: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Inverse variances 1 / (sigma_n^2 + sigma_c^2 / (m r_j)) of each area's curvature
         error, r normalised over the m areas given; in 1/(1/mm)^2 (the cost is then chi-square)."""

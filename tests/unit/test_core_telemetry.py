@@ -47,8 +47,16 @@ def served(tmp_path: Path) -> Any:
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"telemetry")
+    sub.setsockopt(zmq.SUBSCRIBE, b"probe")
     sub.connect(endpoints.telemetry)
-    time.sleep(0.2)  # the subscription reaches the publisher
+    # the subscription has reached the publisher once a probe gets through
+    deadline = time.monotonic() + 5.0
+    while not sub.poll(10):
+        assert time.monotonic() < deadline, "the subscription never reached the publisher"
+        server._pub.send_multipart([b"probe", b""])
+    while sub.poll(50):
+        sub.recv_multipart()  # probes still in flight
+    sub.setsockopt(zmq.UNSUBSCRIBE, b"probe")
     yield core, server, sub
     sub.close(0)
     ctx.term()
